@@ -6,15 +6,17 @@ affine dynamics and, with recurrent transitions, depends on z_{t-1} and x_{t-1}.
 the SLDS's own sample sites (``rslds/pi0``, ``rslds/R``, ``rslds/r``, ``rslds/log_P``,
 ``rslds/dynamics/{init_precision, init_mean, precision, weights}``) with the SLDS's priors.
 
-z is summed out exactly by the forward algorithm (:func:`arhmm_log_likelihood`) inside
-the model, one factor log p(x | θ) (:class:`MarginalARHMM`): its log joint is the SLDS's
-log p(x, θ) with z enumerated — tested against numpyro's funsor enumeration of the SLDS itself.
-Why a factor rather than the enumerated SLDS with :func:`~navsds.evaluation.compare.collapsed_model`:
-the same number, but numpyro's ``TraceEnum_ELBO`` is wrong for enumerated sites inside ``scan``
-(models/slds.py), and funsor's enumeration of the scanned chain costs ~15 s of compilation for the
-value and ~25 s for its gradient on 2 CPU cores, per algorithm; the forward algorithm compiles in
-a fraction of that and runs at the same speed. With no discrete site left, every algorithm of the
-runner scores the same log joint: SVI's ``Trace_ELBO``, NUTS's potential, MAP-EM's -log p(x, θ̂).
+z is summed out exactly by the forward algorithm
+(:func:`~navsds.inference.guides.slds.observed_log_likelihood`) inside the model,
+one factor log p(x | θ) (:class:`MarginalARHMM`): its log joint is the SLDS's log p(x, θ) with z
+enumerated — tested against numpyro's funsor enumeration of the SLDS itself. Why a factor rather
+than the enumerated SLDS with :func:`~navsds.evaluation.compare.collapsed_model`: the same number,
+but numpyro's ``TraceEnum_ELBO`` is wrong for enumerated sites inside ``scan`` (models/slds.py),
+and funsor's enumeration of the scanned chain cost 16 s of compilation for the value and 26 s for
+its gradient (40 sequences, K = 3, on 2 busy CPU cores), per algorithm; the forward algorithm
+compiles in a fraction of that and runs as fast (~1 ms per gradient). With no discrete site left,
+every algorithm of the runner scores the same log joint: SVI's ``Trace_ELBO``, NUTS's potential,
+MAP-EM's -log p(x, θ̂).
 
 Algorithms (:data:`ALGORITHMS`):
 
@@ -29,25 +31,33 @@ Algorithms (:data:`ALGORITHMS`):
 
 Every fit starts from the same kind of point: SLDSGuide's initialisation (k-means segmentation of
 (x_t, x_t - x_{t-1}), then the hard-segmentation M-step; no EM sweeps), for MAP-EM its own start,
-for SVI and NUTS :attr:`~navsds.evaluation.compare.ModelSpec.init_values`.
+for SVI and NUTS :attr:`~navsds.evaluation.compare.ModelSpec.init_values` (with pi0, and P for
+stationary transitions, at their Dirichlet posterior mean rather than the mode, which is 0 for a
+state no sequence starts in: a point of zero density in numpyro's unconstrained space).
 
 Scores specific to this model: the pointwise log-likelihood is per sequence, log p(x_b | θ) by the
-forward algorithm (nats per sequence; ``heldout_ll`` is its posterior-predictive mean over held-out
-sequences). The task metric ``ade`` (metres): for each held-out sequence, the first ``context`` steps
-condition the model (exact forward filter for q(z_{C-1})), then futures are sampled from the model
-(:func:`~navsds.models.slds.sample_step`) over the rest of the sequence, pooled over the posterior
-draws (``forecast_samples`` futures in all); the ADE is the Euclidean distance between the pooled
-predictive mean path and the true positions, in metres (the state's first two dimensions times
-``state_scale``), averaged over each sequence's valid future steps, then over sequences.
+forward algorithm (nats per sequence; ``heldout_ll`` is the mean over held-out sequences of the
+posterior predictive log density). The task metric ``ade`` (metres): for each held-out sequence,
+the first ``context`` steps condition the model (exact forward filter for q(z_{C-1})), then futures
+are sampled from the model (:func:`~navsds.models.slds.sample_step`) over the rest of the
+sequence, pooled over the posterior draws (at least ``forecast_samples`` futures in all, one or
+more per draw); the ADE is the Euclidean distance between the pooled predictive's median path (per
+step and coordinate) and the true positions, in metres (the state's first two dimensions times
+``state_scale``), averaged over each sequence's valid future steps, then over sequences. The
+median, not the mean: a broad posterior (NUTS or AutoNormal on a few sequences) holds some
+explosive draws (A_k with a spectral radius above 1), whose futures grow geometrically and move a
+mean by metres — measured on 8 training pedestrians, the ADE of the NUTS mean path was 9.4 m with
+one set of forecast keys and 0.77 m with another.
 
 :func:`comparison_data` turns scenes into the CLI's data: the fully valid tracks of one agent type
-(Table 1's seeded 0.7 / 0.3 split), their kinematic state every ``stride``-th step (default every
-5th, 0.5 s: 19 steps of 9.1 s tracks), divided by the training RMS of positions and of velocities.
+(Table 1's seeded 0.7 / 0.3 split; at most 16 / 8 of them), their kinematic state every 10th step
+(1 s: 10 steps of 9.1 s tracks), divided by the training RMS of positions and of velocities.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -62,8 +72,8 @@ from numpyro import handlers
 
 from navsds.evaluation.compare import ModelSpec, register_model
 from navsds.evaluation.experiments.table1 import Table1Config, split_agents
-from navsds.evaluation.predictors import kinematic_state
-from navsds.inference.guides.slds import SLDSGuide
+from navsds.evaluation.predictors import TrajectorySet, kinematic_state
+from navsds.inference.guides.slds import SLDSGuide, observed_log_likelihood
 from navsds.inference.hmm import forward_filter
 from navsds.models.slds import (
     SLDS,
@@ -72,9 +82,12 @@ from navsds.models.slds import (
     TransitionKind,
     Transitions,
     check_sequences,
+    dynamics_log_lik,
     sample_step,
     transition_log_probs,
 )
+
+log = logging.getLogger(__name__)
 
 #: The rows ``rslds`` supports, in the default order (no "cavi": SLDSGuide has point parameters only).
 ALGORITHMS = ("map_em", "svi_delta", "svi_normal", "svi_lowrank", "nuts")
@@ -113,7 +126,8 @@ class MarginalARHMM:
             return handlers.substitute(handlers.seed(self._prior, 0), data=dict(values))()
 
     def log_likelihood(self, params: SLDSParams, obs: jax.Array, mask: jax.Array | None = None) -> jax.Array:
-        """[B] log p(x_b | params) with z summed out (:func:`arhmm_log_likelihood`)."""
+        """[B] log p(x_b | params) with z summed out
+        (:func:`~navsds.inference.guides.slds.observed_log_likelihood`)."""
         # jitted: numpyro runs the model eagerly once to set up SVI and NUTS, and an eager forward
         # algorithm compiles op by op (~20 s on 2 CPU cores); inside another jit this one is inlined
         return _jitted_log_likelihood(self.slds, params, obs, mask)
@@ -123,58 +137,7 @@ class MarginalARHMM:
         numpyro.factor(f"{self.name}/log_lik", jnp.sum(self.log_likelihood(p, obs, mask)))
 
 
-def _inverse_factors(cov: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(L_k^-1 [K, D, D], log det L_k [K]) of the Cholesky factors L_k of ``cov`` [K, D, D]."""
-    chol = jnp.linalg.cholesky(cov)
-    eye = jnp.broadcast_to(jnp.eye(cov.shape[-1], dtype=cov.dtype), cov.shape)
-    inv = jax.scipy.linalg.solve_triangular(chol, eye, lower=True)
-    return inv, jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), -1)
-
-
-def _per_state(x: jax.Array, maps: jax.Array) -> jax.Array:
-    """[N, K, D] maps_k x_n for x [N, D] and maps [K, D, D], as one [N, D] @ [D, K D] product."""
-    k, d = maps.shape[0], maps.shape[1]
-    return (x @ jnp.transpose(maps, (2, 0, 1)).reshape(d, k * d)).reshape(x.shape[0], k, d)
-
-
-def dynamics_terms(params: SLDSParams, x: jax.Array) -> jax.Array:
-    """[B, T, K] log N(x_t | A_k x_{t-1} + b_k, Q_k) (t = 0: the initial N(mu0_k, Q0_k)) for x [B, T, D]:
-    :func:`~navsds.models.slds.dynamics_log_lik` batched, from one Cholesky factor per state.
-
-    Whitened residuals L_k^-1 (x_t - A_k x_{t-1} - b_k) = L_k^-1 x_t - (L_k^-1 A_k) x_{t-1} - L_k^-1 b_k,
-    two matrix products over all steps. Why not ``dynamics_log_lik``: it builds a MultivariateNormal
-    per step, whose batched Cholesky makes the gradient ~120 ms for 42 sequences of 19 steps on a
-    CPU (measured), too slow for SVI and NUTS; this is ~0.2 ms."""
-    b_, t_, d = x.shape
-    k = params.A.shape[0]
-    inv_q, logdet_q = _inverse_factors(params.Q)
-    inv_0, logdet_0 = _inverse_factors(params.init_cov)
-    flat = x.reshape(-1, d)
-    white_x = _per_state(flat, inv_q).reshape(b_, t_, k, d)
-    white_ax = _per_state(flat, jnp.einsum("kij,kjl->kil", inv_q, params.A)).reshape(b_, t_, k, d)
-    white = white_x[:, 1:] - white_ax[:, :-1] - jnp.einsum("kij,kj->ki", inv_q, params.b)  # [B, T-1, K, D]
-    white0 = _per_state(x[:, 0], inv_0) - jnp.einsum("kij,kj->ki", inv_0, params.init_mean)  # [B, K, D]
-    first = -0.5 * jnp.sum(white0**2, -1) - logdet_0
-    rest = -0.5 * jnp.sum(white**2, -1) - logdet_q
-    return jnp.concatenate([first[:, None], rest], axis=1) - 0.5 * d * math.log(2.0 * math.pi)
-
-
-def arhmm_log_likelihood(slds: SLDS, params: SLDSParams, x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
-    """[B] exact log p(x_b | params) of the observed-state SLDS ``slds``, z summed out by the forward
-    algorithm (:func:`~navsds.inference.hmm.forward_filter`): the number
-    :func:`~navsds.inference.guides.slds.observed_log_likelihood` gives (tested), with the Gaussian
-    terms of :func:`dynamics_terms`.
-
-    Args:
-        x: [B, T, D] states. mask: [B, T] bool (True = valid; trailing padding), or None.
-    """
-    valid = jnp.ones(x.shape[:2], bool) if mask is None else jnp.asarray(mask, bool)
-    lik = jnp.where(valid[..., None], dynamics_terms(params, x), 0.0)
-    trans = transition_log_probs(params, slds.transitions.kind, x)  # [B, T-1, K, K]
-    return jax.vmap(lambda li, tr, v: forward_filter(params.log_init, tr, li, v)[0])(lik, trans, valid)
-
-
-_jitted_log_likelihood = jax.jit(arhmm_log_likelihood, static_argnums=0)
+_jitted_log_likelihood = jax.jit(observed_log_likelihood, static_argnums=0)
 
 
 def _sequences(data: Any, what: str, dim: int | None) -> tuple[jax.Array, jax.Array]:
@@ -206,7 +169,7 @@ def _sequences(data: Any, what: str, dim: int | None) -> tuple[jax.Array, jax.Ar
 
 
 @partial(jax.jit, static_argnames=("model", "context", "num_samples"))
-def _predictive_mean(
+def _predictive_median(
     model: MarginalARHMM,
     draws: dict[str, jax.Array],
     obs: jax.Array,
@@ -214,9 +177,10 @@ def _predictive_mean(
     context: int,
     num_samples: int,
 ) -> jax.Array:
-    """[A, H, D] the mean of ``num_samples`` sampled futures (steps ``context..T-1``) per posterior
-    draw (site -> [S, ...]), averaged over the draws: the pooled posterior predictive mean path, each
-    sequence conditioned on its first ``context`` steps of ``obs`` [A, T, D]."""
+    """[A, H, D] the per-step, per-coordinate median of ``num_samples`` sampled futures (steps
+    ``context..T-1``) per posterior draw (site -> [S, ...]), pooled over the draws: the median path
+    of the posterior predictive, each sequence conditioned on its first ``context`` steps of ``obs``
+    [A, T, D]."""
     kind = model.slds.transitions.kind
     params = jax.vmap(model.params)(draws)  # leading axis S
     ctx = obs[:, :context]
@@ -226,18 +190,18 @@ def _predictive_mean(
     def filtered(p: SLDSParams) -> jax.Array:
         # [A, K] log p(z_{C-1} | x_{0..C-1}), the exact forward filter on the context
         last = lambda lik, trans: forward_filter(p.log_init, trans, lik)[1][-1]  # noqa: E731
-        return jax.vmap(last)(dynamics_terms(p, ctx), transition_log_probs(p, kind, ctx))
+        return jax.vmap(last)(jax.vmap(lambda c: dynamics_log_lik(p, c))(ctx), transition_log_probs(p, kind, ctx))
 
     log_z = jax.vmap(filtered)(params)  # [S, A, K]
     z = jax.random.categorical(k_z, log_z[:, None], axis=-1, shape=(num_draws, num_samples, num_agents))
     x = jnp.broadcast_to(ctx[:, -1], (num_draws, num_samples, *ctx[:, -1].shape))  # [S, n, A, D]
 
     def step(carry: tuple[jax.Array, jax.Array], key: jax.Array) -> tuple[tuple[jax.Array, jax.Array], jax.Array]:
-        # the model's own step for every draw and sample; only the mean over them is kept, so memory
-        # is one step of S x n x A states, whatever the horizon
+        # the model's own step for every draw and sample; only the median over them is kept, so
+        # memory is one step of S x n x A states, whatever the horizon
         keys = jax.random.split(key, num_draws)
         carry = jax.vmap(lambda k, p, zz, xx: sample_step(k, p, kind, zz, xx))(keys, params, *carry)
-        return carry, jnp.mean(carry[1], axis=(0, 1))
+        return carry, jnp.median(carry[1].reshape(-1, *carry[1].shape[2:]), axis=0)
 
     _, means = jax.lax.scan(step, (z, x), jax.random.split(k_steps, obs.shape[1] - context))  # [H, A, D]
     return jnp.swapaxes(means, 0, 1)
@@ -253,7 +217,7 @@ def forecast_ade(
     forecast_samples: int = 512,
     rng_key: jax.Array | None = None,
 ) -> float:
-    """ADE (metres) of the pooled posterior predictive mean path (see the module docstring).
+    """ADE (metres) of the pooled posterior predictive median path (see the module docstring).
 
     Args:
         model: the model whose sites ``draws`` holds.
@@ -265,12 +229,23 @@ def forecast_ade(
         forecast_samples: futures in all, split over the draws (at least one per draw).
         rng_key: of the futures (default PRNGKey(0), so every algorithm's row uses the same key).
     """
+    obs, mask = jnp.asarray(obs), jnp.asarray(mask, bool)
+    if obs.ndim != 3 or obs.shape[2] != model.slds.latent_dim or obs.shape[2] < 2:
+        raise ValueError(f"obs must be [A, T, {model.slds.latent_dim}] with positions first, got {obs.shape}")
+    if mask.shape != obs.shape[:2]:
+        raise ValueError(f"mask must be {obs.shape[:2]}, got {mask.shape}")
+    if isinstance(context, bool) or not isinstance(context, int | np.integer) or not 1 <= context < obs.shape[1]:
+        raise ValueError(f"context must be an integer in [1, {obs.shape[1] - 1}], got {context!r}")
+    if not bool(jnp.all(mask[:, : context + 1])):
+        raise ValueError(f"mask: every sequence needs its first context + 1 = {context + 1} steps valid")
+    if isinstance(forecast_samples, bool) or not isinstance(forecast_samples, int | np.integer) or forecast_samples < 1:
+        raise ValueError(f"forecast_samples must be a positive integer, got {forecast_samples!r}")
     num_draws = int(next(iter(draws.values())).shape[0])
     per_draw = max(1, math.ceil(forecast_samples / num_draws))
     key = jax.random.PRNGKey(0) if rng_key is None else rng_key
-    mean = _predictive_mean(model, dict(draws), obs, key, context, per_draw)  # [A, H, D]
+    path = _predictive_median(model, dict(draws), obs, key, int(context), per_draw)  # [A, H, D]
     scale = jnp.asarray(state_scale)[:2]
-    error = jnp.linalg.norm((mean[..., :2] - obs[:, context:, :2]) * scale, axis=-1)  # [A, H]
+    error = jnp.linalg.norm((path[..., :2] - obs[:, context:, :2]) * scale, axis=-1)  # [A, H]
     valid = mask[:, context:]
     per_sequence = jnp.sum(jnp.where(valid, error, 0.0), 1) / jnp.sum(valid, 1)
     return float(jnp.mean(per_sequence))
@@ -299,7 +274,7 @@ def rslds_spec(
         num_states: K >= 1 intents.
         transitions: "stationary", "recurrent" (default) or "recurrent_only", or a
             :class:`~navsds.models.slds.Transitions` (with its prior).
-        dynamics: the dynamics' prior (default :class:`~navsds.models.slds.AffineGaussianDynamics()`,
+        dynamics: the dynamics' prior (default :class:`~navsds.models.slds.AffineGaussianDynamics`,
             noise variance 0.01 per step: meant for a state scaled to unit RMS).
         recurrence_scale: prior standard deviation of the recurrence weights R (logits per unit of
             the state) and of the logits log_P and r, in place of the Transitions' own (10).
@@ -410,23 +385,31 @@ def comparison_data(
     *,
     seed: int,
     agent_type: str,
-    stride: int = 5,
+    stride: int = 10,
+    max_train: int | None = 16,
+    max_test: int | None = 8,
     num_states: int = 3,
 ) -> tuple[tuple[jax.Array, jax.Array], tuple[jax.Array, jax.Array], dict[str, Any]]:
     """(train, test, builder options) of ``navsds compare --model rslds``.
 
     The fully valid tracks of ``agent_type`` in ``scenes``, split by Table 1's seeded 0.7 / 0.3
-    :func:`~navsds.evaluation.experiments.table1.split_agents`, each in its own frame at step 0; the
-    kinematic state (x, y, vx, vy) every ``stride``-th step (5: 0.5 s at 10 Hz, 19 steps of a 9.1 s
-    track), divided by the training RMS of positions and of velocities (as
-    :class:`~navsds.evaluation.predictors.SLDSPredictor`): the dynamics prior's noise variance 0.01
-    then means about 10 % of the state's spread.
+    :func:`~navsds.evaluation.experiments.table1.split_agents`, each in its own frame at step 0;
+    at most ``max_train`` / ``max_test`` of them (a subset seeded by ``seed``; None keeps all, the
+    counts are logged); the kinematic state (x, y, vx, vy) every ``stride``-th step (10: 1 s at
+    10 Hz, 10 steps of a 9.1 s track), divided by the training RMS of positions and of velocities
+    (as :class:`~navsds.evaluation.predictors.SLDSPredictor`): the dynamics prior's noise variance
+    0.01 then means about 10 % of the state's spread.
+
+    Why the default sizes: NUTS. One leapfrog step costs ~1 ms on a CPU whatever the data (the
+    prior's Wishart and matrix-normal densities and their inverses dominate, not the forward
+    algorithm) and ~2.5 ms for 42 sequences of 10 steps; with 63 steps per iteration its 2 x 1000
+    iterations take minutes, so the data are kept to what a couple of minutes allow.
 
     The options: K = ``num_states``, recurrent transitions with recurrence priors of standard
     deviation 2 (logits per unit RMS of the state: still room for near-certain switches), the ADE's
     context a quarter of the steps. Why not the SLDS's default 10: the softmax is unchanged by a
     shift of each row of log_P (and of r), so those directions are known only through the prior;
-    10 wide, NUTS needs 255 leapfrog steps per iteration on the 12 default scenes' pedestrians, at
+    10 wide, NUTS needed 255 leapfrog steps per iteration on the 12 default scenes' pedestrians, at
     2 it needs 63 (measured, 500 warm-up steps), a quarter of the time.
 
     Returns:
@@ -434,11 +417,23 @@ def comparison_data(
         (num_states, transitions, recurrence_scale, state_scale [4] in metres and metres per second,
         context).
     """
-    if isinstance(stride, bool) or not isinstance(stride, int | np.integer) or stride < 1:
-        raise ValueError(f"stride must be a positive integer, got {stride!r}")
+    for name, value in (("stride", stride), ("max_train", max_train), ("max_test", max_test)):
+        if value is None and name != "stride":
+            continue
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+            raise ValueError(f"{name} must be a positive integer, got {value!r}")
     split = split_agents(scenes, agent_type, Table1Config(seed=seed))
-    train = kinematic_state(split.train)[:, ::stride]
-    test = kinematic_state(split.test)[:, ::stride]
+    rng = np.random.default_rng(seed)
+
+    def subset(tracks: TrajectorySet, limit: int | None, what: str) -> np.ndarray:
+        state = kinematic_state(tracks)[:, ::stride]
+        if limit is None or state.shape[0] <= limit:
+            return state
+        keep = np.sort(rng.choice(state.shape[0], limit, replace=False))
+        log.info("rslds comparison: %d of %d %s %s tracks kept (max_%s)", limit, state.shape[0], what, agent_type, what)
+        return state[keep]
+
+    train, test = subset(split.train, max_train, "train"), subset(split.test, max_test, "test")
     pos_rms = float(np.sqrt(np.mean(train[..., :2] ** 2))) + 1e-6
     vel_rms = float(np.sqrt(np.mean(train[..., 2:] ** 2))) + 1e-6
     scale = np.array([pos_rms, pos_rms, vel_rms, vel_rms])
@@ -446,13 +441,12 @@ def comparison_data(
     def arrays(state: np.ndarray) -> tuple[jax.Array, jax.Array]:
         return jnp.asarray(state / scale), jnp.ones(state.shape[:2], bool)
 
-    context = max(1, train.shape[1] // 4)
     options = {
         "num_states": num_states,
         "transitions": "recurrent",
         "recurrence_scale": 2.0,
         "state_scale": tuple(scale.tolist()),
-        "context": context,
+        "context": max(1, train.shape[1] // 4),
     }
     return arrays(train), arrays(test), options
 
@@ -460,9 +454,7 @@ def comparison_data(
 __all__ = [
     "ALGORITHMS",
     "MarginalARHMM",
-    "arhmm_log_likelihood",
     "comparison_data",
-    "dynamics_terms",
     "forecast_ade",
     "rslds_spec",
 ]

@@ -15,7 +15,17 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax.scipy.linalg import cho_solve, solve_triangular
+from jax.scipy.linalg import cho_solve
+
+from navsds.inference.small_linalg import (
+    cholesky,
+    lower_inverse,
+    lower_solve,
+    matmul,
+    matvec,
+    vector_lower_solve,
+    vector_lower_transpose_solve,
+)
 
 _LOG_2PI = jnp.log(2.0 * jnp.pi)
 
@@ -35,13 +45,13 @@ class BlockCholesky(NamedTuple):
 def block_cholesky(diag: jax.Array, lower: jax.Array) -> BlockCholesky:
     """Cholesky factor of the symmetric positive-definite block-tridiagonal J given by ``diag``
     [T, D, D] and ``lower`` [T-1, D, D] (J_{t+1,t}). NaN blocks if J is not positive definite."""
-    l0 = jnp.linalg.cholesky(diag[0])
+    l0 = cholesky(diag[0])
 
     def step(l_prev, inputs):
         d_t, j_t = inputs  # J_{t,t}, J_{t,t-1}
         # L_{t,t-1} = J_{t,t-1} L_{t-1}^{-T}
-        off = solve_triangular(l_prev, j_t.T, lower=True).T
-        l_t = jnp.linalg.cholesky(d_t - off @ off.T)
+        off = lower_solve(l_prev, j_t.T).T
+        l_t = cholesky(d_t - matmul(off, off.T))
         return l_t, (l_t, off)
 
     _, (ls, offs) = jax.lax.scan(step, l0, (diag[1:], lower))
@@ -55,11 +65,11 @@ def block_logdet(chol: BlockCholesky) -> jax.Array:
 
 def _forward_sub(chol: BlockCholesky, rhs: jax.Array) -> jax.Array:
     """L^{-1} rhs for rhs [T, D]."""
-    w0 = solve_triangular(chol.diag[0], rhs[0], lower=True)
+    w0 = vector_lower_solve(chol.diag[0], rhs[0])
 
     def step(w_prev, inputs):
         l_t, off, r_t = inputs
-        w = solve_triangular(l_t, r_t - off @ w_prev, lower=True)
+        w = vector_lower_solve(l_t, r_t - matvec(off, w_prev))
         return w, w
 
     _, ws = jax.lax.scan(step, w0, (chol.diag[1:], chol.lower, rhs[1:]))
@@ -68,11 +78,11 @@ def _forward_sub(chol: BlockCholesky, rhs: jax.Array) -> jax.Array:
 
 def _backward_sub(chol: BlockCholesky, rhs: jax.Array) -> jax.Array:
     """L^{-T} rhs for rhs [T, D]."""
-    x_last = solve_triangular(chol.diag[-1], rhs[-1], lower=True, trans="T")
+    x_last = vector_lower_transpose_solve(chol.diag[-1], rhs[-1])
 
     def step(x_next, inputs):
         l_t, off, r_t = inputs  # L_t, L_{t+1,t}, rhs_t
-        x = solve_triangular(l_t, r_t - off.T @ x_next, lower=True, trans="T")
+        x = vector_lower_transpose_solve(l_t, r_t - matvec(off.T, x_next))
         return x, x
 
     _, xs = jax.lax.scan(step, x_last, (chol.diag[:-1], chol.lower, rhs[:-1]), reverse=True)
@@ -102,20 +112,15 @@ def block_covariances(chol: BlockCholesky) -> tuple[jax.Array, jax.Array]:
     Sigma_{t+1,t} = -Sigma_{t+1,t+1} L_{t+1,t} L_t^{-1} and
     Sigma_{t,t} = L_t^{-T} (L_t^{-1} - L_{t+1,t}^T Sigma_{t+1,t}).
     """
-    d = chol.diag.shape[-1]
-    eye = jnp.eye(d, dtype=chol.diag.dtype)
-
-    def inv_lower(l_t):
-        return solve_triangular(l_t, eye, lower=True)
-
+    inv_lower = lower_inverse
     l_inv_last = inv_lower(chol.diag[-1])
-    cov_last = l_inv_last.T @ l_inv_last
+    cov_last = matmul(l_inv_last.T, l_inv_last)
 
     def step(cov_next, inputs):
         l_t, off = inputs
         l_inv = inv_lower(l_t)
-        cross = -cov_next @ off @ l_inv  # Cov(x_{t+1}, x_t)
-        cov = l_inv.T @ (l_inv - off.T @ cross)
+        cross = -matmul(matmul(cov_next, off), l_inv)  # Cov(x_{t+1}, x_t)
+        cov = matmul(l_inv.T, l_inv - matmul(off.T, cross))
         cov = 0.5 * (cov + cov.T)
         return cov, (cov, cross)
 

@@ -27,7 +27,10 @@ wrong value for enumerated sites inside ``scan`` (it never eliminates the Markov
 
 The pure functions :func:`transition_log_probs`, :func:`dynamics_log_lik` and
 :func:`emission_log_lik` give the model's log densities of one sequence at point parameters
-(:class:`SLDSParams`); inference builds on them. :func:`sample_step` draws one step of the model
+(:class:`SLDSParams`); inference builds on them, and on the weighted forms the Laplace-EM sweep needs
+without forming [T-1, K, K] arrays: :func:`transition_log_lik` (sum of weighted transition log
+probabilities), :func:`transition_normaliser` (one log normaliser per row and step) and
+:func:`transition_curvature` (its negative Hessian in x). :func:`sample_step` draws one step of the model
 (z_t, x_t given z_{t-1}, x_{t-1}) at point parameters, for forecasting.
 """
 
@@ -42,6 +45,8 @@ import jax.numpy as jnp
 import numpy as np
 import numpyro
 import numpyro.distributions as dist
+from jax.scipy.linalg import solve_triangular
+from jax.scipy.special import logsumexp
 from numpyro import handlers
 from numpyro.contrib.control_flow import scan
 
@@ -402,6 +407,51 @@ def sample_step(
 # --- log densities of one sequence at point parameters -------------------------------------------
 
 
+def _recurrence(params: SLDSParams, x_prev: jax.Array) -> jax.Array:
+    """[..., K] the x-dependent logits R x_{t-1} + r for x_prev [..., D]."""
+    return jnp.einsum("kd,...d->...k", params.R, x_prev) + params.r
+
+
+def _shifted_exponentials(trans_logits: jax.Array, rec: jax.Array) -> tuple[jax.Array, ...]:
+    """The recurrent transitions' exponentials, each shifted by its maximum: ``e_rec`` [..., K] =
+    exp(rec - m), ``e_logits`` [K, K] = exp(trans_logits - c), their row sums ``s`` [..., K] =
+    e_rec @ e_logits^T, and the shifts m [..., 1], c [K]. Then p(j | i) = e_logits[i, j] e_rec[j] / s[i]
+    and the row normaliser is log s + m + c: K exponentials per step instead of K^2. Exact up to
+    rounding unless, for some row i, every j is at least ~700 nats (float64; ~87 in float32) below
+    the row's best logit or the step's best recurrence term: no fitted model comes near that."""
+    m = jax.lax.stop_gradient(jnp.max(rec, axis=-1, keepdims=True))
+    c = jax.lax.stop_gradient(jnp.max(trans_logits, axis=-1))
+    e_rec, e_logits = jnp.exp(rec - m), jnp.exp(trans_logits - c[:, None])
+    return e_rec, e_logits, e_rec @ e_logits.T, m, c
+
+
+@jax.custom_vjp
+def _row_normaliser(trans_logits: jax.Array, rec: jax.Array) -> jax.Array:
+    """[..., K] log sum_j exp(trans_logits[i, j] + rec[..., j]) for every row i (trans_logits
+    [K, K]; :func:`_shifted_exponentials`). Its gradient is written out (below): with g the
+    cotangent and p_ij = e_logits[i, j] e_rec[j] / s_i, d rec_j = sum_i g_i p_ij = e_rec_j
+    ((g / s) @ e_logits)_j and d trans_logits_ij = sum over steps of g_i p_ij, two matmuls, where
+    JAX's own reverse pass through the shifted exponentials and the matmul measured ~4x the value."""
+    _, _, s, m, c = _shifted_exponentials(trans_logits, rec)
+    return jnp.log(s) + m + c
+
+
+def _row_normaliser_fwd(trans_logits: jax.Array, rec: jax.Array):
+    e_rec, e_logits, s, m, c = _shifted_exponentials(trans_logits, rec)
+    return jnp.log(s) + m + c, (e_rec, e_logits, s)
+
+
+def _row_normaliser_bwd(residuals, g: jax.Array):
+    e_rec, e_logits, s = residuals
+    g_s = g / s  # [..., K]
+    d_rec = e_rec * (g_s @ e_logits)
+    d_logits = e_logits * jnp.einsum("...i,...j->ij", g_s, e_rec)
+    return d_logits, d_rec
+
+
+_row_normaliser.defvjp(_row_normaliser_fwd, _row_normaliser_bwd)
+
+
 def transition_log_probs(params: SLDSParams, kind: TransitionKind, x: jax.Array) -> jax.Array:
     """[..., T-1, K, K] log p(z_t = j | z_{t-1} = i, x_{t-1}) for x [..., T, D] (rows normalised)."""
     k = params.log_init.shape[-1]
@@ -409,24 +459,103 @@ def transition_log_probs(params: SLDSParams, kind: TransitionKind, x: jax.Array)
     if kind == "stationary":
         lp = jax.nn.log_softmax(params.trans_logits, axis=-1)
         return jnp.broadcast_to(lp, (*x_prev.shape[:-1], k, k))
-    rec = jnp.einsum("kd,...d->...k", params.R, x_prev) + params.r  # [..., T-1, K]
+    rec = _recurrence(params, x_prev)  # [..., T-1, K]
     if kind == "recurrent_only":
         return jnp.broadcast_to(jax.nn.log_softmax(rec, axis=-1)[..., None, :], (*rec.shape[:-1], k, k))
-    return jax.nn.log_softmax(params.trans_logits + rec[..., None, :], axis=-1)
+    return params.trans_logits + rec[..., None, :] - _row_normaliser(params.trans_logits, rec)[..., :, None]
+
+
+def transition_normaliser(params: SLDSParams, kind: TransitionKind, x: jax.Array) -> jax.Array:
+    """[..., T-1, K] log sum_j exp(logits[i, j]) of the transition logits of every row i at every step
+    t >= 1, for x [..., T, D]: log p(z_t = j | z_{t-1} = i, x_{t-1}) = logits[i, j] - normaliser[i]."""
+    k = params.log_init.shape[-1]
+    x_prev = x[..., :-1, :]
+    if kind == "stationary":
+        return jnp.broadcast_to(logsumexp(params.trans_logits, axis=-1), (*x_prev.shape[:-1], k))
+    rec = _recurrence(params, x_prev)
+    if kind == "recurrent_only":
+        return jnp.broadcast_to(logsumexp(rec, axis=-1, keepdims=True), rec.shape)
+    return _row_normaliser(params.trans_logits, rec)
+
+
+def transition_log_lik(params: SLDSParams, kind: TransitionKind, x: jax.Array, weights: jax.Array) -> jax.Array:
+    """[...] sum over t, i, j of ``weights[..., t, i, j]`` log p(z_t = j | z_{t-1} = i, x_{t-1}) for
+    x [..., T, D] and weights [..., T-1, K, K] (batch dimensions broadcast; e.g. q(z_{t-1}, z_t)).
+
+    Equal to ``sum(weights * transition_log_probs(...))`` but never forms the [T-1, K, K] log
+    probabilities: the linear part needs only the row and column sums of the weights, and the
+    normaliser is one value per row (:func:`transition_normaliser`). This is the cost of the recurrence in
+    the Laplace step and the L-BFGS M-step."""
+    if kind == "stationary":
+        return jnp.sum(weights * jax.nn.log_softmax(params.trans_logits, axis=-1), axis=(-3, -2, -1))
+    linear = jnp.sum(jnp.sum(weights, axis=-2) * _recurrence(params, x[..., :-1, :]), axis=(-2, -1))
+    if kind == "recurrent":
+        linear = linear + jnp.sum(weights * params.trans_logits, axis=(-3, -2, -1))
+    return linear - jnp.sum(jnp.sum(weights, axis=-1) * transition_normaliser(params, kind, x), axis=(-2, -1))
+
+
+def transition_curvature(params: SLDSParams, kind: TransitionKind, x: jax.Array, weights: jax.Array) -> jax.Array:
+    """[..., T-1, D, D] the negative Hessian of :func:`transition_log_lik` in x_{t-1}, per step (the
+    term is a sum of functions of single steps, so its Hessian is block diagonal; zero for
+    stationary transitions). With q_i = sum_j weights[t, i, j] and p_i the softmax row i at step t:
+    sum_i q_i R^T (diag(p_i) - p_i p_i^T) R, formed as sum_j (sum_i q_i p_ij) R_j R_j^T minus
+    sum_i q_i (R^T p_i)(R^T p_i)^T without a [T-1, K, K] array (O(K^2 D) work per step)."""
+    d = x.shape[-1]
+    k = params.log_init.shape[-1]
+    shape = (*jnp.broadcast_shapes(x.shape[:-2], weights.shape[:-3]), x.shape[-2] - 1, d, d)
+    if kind == "stationary":
+        return jnp.zeros(shape, x.dtype)
+    rec = _recurrence(params, x[..., :-1, :])  # [..., T-1, K]
+    row = jnp.sum(weights, axis=-1)  # [..., T-1, K]
+    r_outer = jnp.einsum("jd,je->jde", params.R, params.R).reshape(k, d * d)
+    if kind == "recurrent_only":
+        p = jax.nn.softmax(rec, axis=-1)
+        a = p @ params.R  # [..., T-1, D]
+        curv = (p @ r_outer).reshape(*p.shape[:-1], d, d) - a[..., :, None] * a[..., None, :]
+        return jnp.broadcast_to(jnp.sum(row, -1)[..., None, None] * curv, shape)
+    e_rec, e_logits, s, _, _ = _shifted_exponentials(params.trans_logits, rec)
+    mass = e_rec * ((row / s) @ e_logits)  # [..., T-1, K]: sum_i q_i p_ij
+    # R^T p_i = sum_j e_logits[i, j] e_rec[j] R_j / s_i: E is shared by every step, so a plain matmul
+    a = jnp.einsum("ij,...jd->...id", e_logits, e_rec[..., None] * params.R) / s[..., None]  # [..., T-1, K, D]
+    qa = row[..., None] * a
+    # the D x D spread entry by entry: reductions over K of [..., T-1, K] products, no [K, D, D] array
+    spread = [[jnp.sum(qa[..., u] * a[..., v], axis=-1) for v in range(d)] for u in range(d)]
+    spread = jnp.stack([jnp.stack(row_, axis=-1) for row_ in spread], axis=-2)
+    return jnp.broadcast_to((mass @ r_outer).reshape(*mass.shape[:-1], d, d) - spread, shape)
+
+
+def _whitening(cov: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(W [K, D, D], log det [K]) of covariances [K, D, D]: W = L^-1 for cov = L L^T, so that
+    ||W e||^2 = e^T cov^-1 e. One Cholesky per state, shared by every step."""
+    chol = jnp.linalg.cholesky(cov)
+    eye = jnp.broadcast_to(jnp.eye(cov.shape[-1], dtype=cov.dtype), cov.shape)
+    inv = solve_triangular(chol, eye, lower=True)
+    return inv, 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)
 
 
 def dynamics_log_lik(params: SLDSParams, x: jax.Array) -> jax.Array:
-    """[T, K] log N(x_t | A_k x_{t-1} + b_k, Q_k) (and the initial N(mu0_k, Q0_k) at t = 0) for x [T, D]."""
-    first = dist.MultivariateNormal(params.init_mean, params.init_cov).log_prob(x[0])  # [K]
-    pred = jnp.einsum("kij,tj->tki", params.A, x[:-1]) + params.b  # [T-1, K, D]
-    rest = dist.MultivariateNormal(pred, params.Q).log_prob(x[1:, None, :])
+    """[T, K] log N(x_t | A_k x_{t-1} + b_k, Q_k) (and the initial N(mu0_k, Q0_k) at t = 0) for x [T, D].
+
+    In whitened form, W_k x_t - (W_k A_k) x_{t-1} - W_k b_k with W_k = chol(Q_k)^-1: the
+    per-step work is two small matmuls, and its gradient in x (the Laplace step's) is as cheap."""
+    d = x.shape[-1]
+    w0, logdet0 = _whitening(params.init_cov)
+    white0 = jnp.einsum("kij,kj->ki", w0, x[0] - params.init_mean)
+    first = -0.5 * (d * _LOG_2PI + logdet0 + jnp.sum(white0**2, axis=-1))  # [K]
+    w, logdet = _whitening(params.Q)
+    white = (
+        jnp.einsum("kij,tj->tki", w, x[1:])
+        - jnp.einsum("kij,tj->tki", w @ params.A, x[:-1])
+        - jnp.einsum("kij,kj->ki", w, params.b)
+    )  # [T-1, K, D]
+    rest = -0.5 * (d * _LOG_2PI + logdet + jnp.sum(white**2, axis=-1))
     return jnp.concatenate([first[None], rest], axis=0)
 
 
 def emission_log_lik(params: SLDSParams, x: jax.Array, y: jax.Array) -> jax.Array:
     """[T] log N(y_t | C x_t + d, diag(obs_var)) for x [T, D], y [T, N]."""
-    mean = x @ params.C.T + params.d
-    return jnp.sum(dist.Normal(mean, jnp.sqrt(params.obs_var)).log_prob(y), axis=-1)
+    resid = y - x @ params.C.T - params.d
+    return -0.5 * jnp.sum(_LOG_2PI + jnp.log(params.obs_var) + resid**2 / params.obs_var, axis=-1)
 
 
 def check_sequences(obs: jax.Array, mask: jax.Array | None, dim: int, name: str, min_length: int = 1) -> None:

@@ -221,18 +221,18 @@ class TurningEMGuide:
     def dynamics(self) -> ConstantTurnRate:
         return self.model.slds.dynamics
 
-    def params(self, state: TurningState) -> SLDSParams:
-        k = state.turn_rate.shape[0]
-        f, q = self.dynamics.matrices(state.turn_rate, state.accel_std)
-        zeros = jnp.zeros((k, 4))
-        init_cov = jnp.broadcast_to(jnp.diag(jnp.asarray(self.dynamics.init_var)), (k, 4, 4))
-        return SLDSParams(
-            state.log_init, state.log_trans, zeros, jnp.zeros(k), zeros, init_cov, f, zeros, q,
-            jnp.eye(4), jnp.zeros(4), jnp.ones(4),
-        )  # fmt: skip
-
     def site_values(self, state: TurningState) -> dict[str, jax.Array]:
-        return self.model.slds.site_values(self.params(state))
+        name = self.model.name
+        return {
+            f"{name}/pi0": jnp.exp(state.log_init),
+            f"{name}/P": jnp.exp(state.log_trans),
+            f"{name}/dynamics/turn_rate": state.turn_rate,
+            f"{name}/dynamics/accel_std": state.accel_std,
+        }
+
+    def params(self, state: TurningState) -> SLDSParams:
+        # the model assembles its own parameters from the sites: no second copy of ConstantTurnRate.sample
+        return self.model.params(self.site_values(state))
 
     def init(self, rng_key: jax.Array, obs: jax.Array, mask: jax.Array | None = None) -> TurningState:
         k = self.model.slds.num_states

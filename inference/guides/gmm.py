@@ -27,6 +27,7 @@ from jax.scipy.linalg import cho_solve, solve_triangular
 from jax.scipy.special import digamma, gammaln, multigammaln, xlogy
 from numpyro import handlers
 
+from navsds.inference import small_linalg
 from navsds.inference.kmeans import kmeans
 from navsds.models.mixtures import GMM, MixtureParams, check_trajectories
 
@@ -55,30 +56,6 @@ class GMMState(NamedTuple):
 
 def _mask(data: jax.Array, mask: jax.Array | None) -> jax.Array:
     return jnp.ones(data.shape[0], data.dtype) if mask is None else jnp.asarray(mask, data.dtype)
-
-
-def _cholesky(a: jax.Array) -> jax.Array:
-    """Lower Cholesky factors of a batch [..., D, D]. For D = 2 in closed form: XLA's batched
-    Cholesky on 2 x 2 blocks costs far more than these few elementwise operations on CPU (the per-step
-    summaries of :mod:`navsds.evaluation.predictive` fit tens of thousands of 2-D mixtures)."""
-    if a.shape[-1] != 2:
-        return jnp.linalg.cholesky(a)
-    l00 = jnp.sqrt(a[..., 0, 0])
-    l10 = a[..., 1, 0] / l00
-    l11 = jnp.sqrt(a[..., 1, 1] - l10**2)
-    zero = jnp.zeros_like(l00)
-    return jnp.stack([jnp.stack([l00, zero], -1), jnp.stack([l10, l11], -1)], -2)
-
-
-def _lower_solve(factor: jax.Array, b: jax.Array) -> jax.Array:
-    """``factor^-1 b`` for lower-triangular ``factor`` [K, D, D] and ``b`` [K, D] or [K, D, M] (closed
-    form for D = 2, see :func:`_cholesky`)."""
-    if factor.shape[-1] != 2:
-        return jax.vmap(lambda f, v: solve_triangular(f, v, lower=True))(factor, b)
-    f = factor[:, :, :, None] if b.ndim == 3 else factor
-    x0 = b[:, 0] / f[:, 0, 0]
-    x1 = (b[:, 1] - f[:, 1, 0] * x0) / f[:, 1, 1]
-    return jnp.stack([x0, x1], 1)
 
 
 @dataclass(frozen=True)
@@ -145,7 +122,7 @@ class GMMGuide:
     def _whiten(self, state: GMMState, data: jax.Array) -> jax.Array:
         """[K, D, N] L_k^-1 (x_n - m_k), with W_k^-1 = L_k L_k^T (full covariance)."""
         centred = data[None, :, :] - state.mean[:, None, :]  # [K, N, D]
-        return _lower_solve(state.scale_inv, jnp.swapaxes(centred, 1, 2))
+        return small_linalg.lower_solve(state.scale_inv, jnp.swapaxes(centred, 1, 2))
 
     def _prior_trace(
         self, state: GMMState, log_resp: jax.Array, data: jax.Array, mask: jax.Array | None, white: jax.Array
@@ -160,8 +137,8 @@ class GMMGuide:
         counts = jnp.sum(resp, 0)
         xbar = (resp.T @ data) / jnp.maximum(counts, jnp.finfo(data.dtype).tiny)[:, None]
         shrink = p.kappa * counts / (p.kappa + counts)
-        u = _lower_solve(state.scale_inv, state.mean - xbar)
-        v = _lower_solve(state.scale_inv, xbar - p.mean)
+        u = small_linalg.vector_lower_solve(state.scale_inv, state.mean - xbar)
+        v = small_linalg.vector_lower_solve(state.scale_inv, xbar - p.mean)
         weighted = jnp.einsum("nk,kdn->kd", resp, white)  # Σ_n r_nk white_nk
         tr_sw = (jnp.einsum("nk,kn->k", resp, jnp.sum(white**2, 1)) + 2.0 * jnp.sum(u * weighted, 1)
                  + counts * jnp.sum(u**2, 1) + shrink * jnp.sum(v**2, 1))
@@ -183,7 +160,7 @@ class GMMGuide:
             centred = data[None, :, :] - xbar[:, None, :]  # [K, N, D]
             scatter = jnp.einsum("kn,kni,knj->kij", resp.T, centred, centred)
             scale_inv = p.scale_inv[None] + scatter + shrink[:, None, None] * diff0[:, :, None] * diff0[:, None, :]
-            scale_inv = _cholesky(scale_inv)
+            scale_inv = small_linalg.cholesky(scale_inv)
         else:
             # Σ_n r (x - x̄)² as matrix products (no [K, N, D] array), about the prior mean (the data
             # mean) to keep the cancellation small; clipped at 0 against rounding
@@ -261,7 +238,7 @@ class GMMGuide:
                 # tr(W0^-1 W_k) = || L_k^-1 L0 ||_F^2 with W_k^-1 = L_k L_k^T, W0^-1 = L0 L0^T
                 trace = jax.vmap(lambda f: jnp.sum(solve_triangular(f, prior_chol, lower=True) ** 2))(chol)
             # (m - m0)^T W_k (m - m0) = || L_k^-1 (m - m0) ||^2
-            quad = jnp.sum(_lower_solve(chol, dm) ** 2, 1)
+            quad = jnp.sum(small_linalg.vector_lower_solve(chol, dm) ** 2, 1)
             kl_wishart = (
                 0.5 * (nu - nu0) * e_logdet - 0.5 * nu * d + 0.5 * nu * trace
                 + 0.5 * (nu0 - nu) * d * jnp.log(2.0) - 0.5 * nu * logdet_w + 0.5 * nu0 * logdet_w0
@@ -326,7 +303,7 @@ class GMMGuide:
             logdet_prec = -2.0 * jnp.sum(jnp.log(jnp.diagonal(factor, axis1=1, axis2=2)), 1)
             if trace is None:
                 trace = jax.vmap(lambda f: jnp.sum(solve_triangular(f, prior_chol, lower=True) ** 2))(factor)
-            quad = jnp.sum(_lower_solve(factor, dm) ** 2, 1)
+            quad = jnp.sum(small_linalg.vector_lower_solve(factor, dm) ** 2, 1)
             logdet_w0 = -2.0 * jnp.sum(jnp.log(jnp.diagonal(prior_chol)))
             log_wishart = (
                 0.5 * (p.dof - d - 1.0) * logdet_prec - 0.5 * trace - 0.5 * p.dof * d * jnp.log(2.0)

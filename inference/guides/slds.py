@@ -53,7 +53,10 @@ from navsds.models.slds import (
     check_sequences,
     dynamics_log_lik,
     emission_log_lik,
+    transition_curvature,
+    transition_log_lik,
     transition_log_probs,
+    transition_normaliser,
 )
 
 _LOG_2PI = jnp.log(2.0 * jnp.pi)
@@ -100,24 +103,24 @@ def _outer(a: jax.Array, b: jax.Array) -> jax.Array:
 
 def expected_dynamics_log_lik(params: SLDSParams, mean: jax.Array, cov: jax.Array, cross: jax.Array) -> jax.Array:
     """[T, K] E_q[log N(x_t | A_k x_{t-1} + b_k, Q_k)] (t = 0: the initial N(mu0_k, Q0_k)) for one
-    sequence with q(x) moments ``mean`` [T, D], ``cov`` [T, D, D], ``cross`` [T-1, D, D]."""
-    d = mean.shape[-1]
+    sequence with q(x) moments ``mean`` [T, D], ``cov`` [T, D, D], ``cross`` [T-1, D, D].
+
+    The log density at the mean (:func:`~navsds.models.slds.dynamics_log_lik`) minus half the
+    expected quadratic form of the deviations, tr(Q_k^-1 E[e e^T]) with e = (x_t - m_t) - A_k (x_{t-1}
+    - m_{t-1}): <Q_k^-1, cov_t> + <A_k^T Q_k^-1 A_k, cov_{t-1}> - 2 <Q_k^-1 A_k, cross_t>, each an
+    inner product of flattened D x D blocks, so one plain [T, D^2] x [D^2, K] product per term."""
+    d = params.A.shape[-1]
     q_inv = jnp.linalg.inv(params.Q)
-    q0_inv = jnp.linalg.inv(params.init_cov)
-    logdet_q = jnp.linalg.slogdet(params.Q)[1]
-    logdet_q0 = jnp.linalg.slogdet(params.init_cov)[1]
-    # t = 0
-    diff0 = mean[0] - params.init_mean  # [K, D]
-    quad0 = jnp.einsum("ki,kij,kj->k", diff0, q0_inv, diff0) + jnp.einsum("kij,ji->k", q0_inv, cov[0])
-    first = -0.5 * (d * _LOG_2PI + logdet_q0 + quad0)
-    # t >= 1: residual e = x_t - A x_{t-1} - b, E[e e^T] = Cov terms + outer of the mean residual
-    res = mean[1:, None, :] - jnp.einsum("kij,tj->tki", params.A, mean[:-1]) - params.b  # [T-1, K, D]
-    a_cov_a = jnp.einsum("kij,tjl,kml->tkim", params.A, cov[:-1], params.A)
-    a_cross = jnp.einsum("kij,tlj->tkil", params.A, cross)  # A Cov(x_{t-1}, x_t) = A cross^T
-    e_cov = cov[1:, None] + a_cov_a - a_cross - jnp.swapaxes(a_cross, -1, -2)
-    quad = jnp.einsum("tki,kij,tkj->tk", res, q_inv, res) + jnp.einsum("kij,tkji->tk", q_inv, e_cov)
-    rest = -0.5 * (d * _LOG_2PI + logdet_q + quad)
-    return jnp.concatenate([first[None], rest], axis=0)
+    flat = lambda a: a.reshape(*a.shape[:-2], d * d)  # noqa: E731
+    per_state = lambda blocks, maps: flat(blocks) @ flat(maps).T  # noqa: E731  [T, K]
+    first = per_state(cov[0], jnp.linalg.inv(params.init_cov))  # [K]
+    rest = (
+        per_state(cov[1:], q_inv)
+        + per_state(cov[:-1], jnp.swapaxes(params.A, -1, -2) @ q_inv @ params.A)
+        - 2.0 * per_state(cross, q_inv @ params.A)
+    )
+    trace = jnp.concatenate([first[None], rest], axis=0)
+    return dynamics_log_lik(params, mean) - 0.5 * trace
 
 
 def expected_emission_log_lik(params: SLDSParams, mean: jax.Array, cov: jax.Array, y: jax.Array) -> jax.Array:
@@ -137,7 +140,8 @@ class SLDSGuide:
     Attributes:
         model: the SLDS.
         num_samples: Monte Carlo draws of q(x) per sweep for the recurrence terms.
-        newton_steps: Newton steps of the Laplace update per sweep (warm-started).
+        newton_steps: Newton steps of the Laplace update per sweep (warm-started; on the shared K = 10
+            benchmark a third step changed the ELBO after 25 sweeps by less than 1e-4 nats per step).
         lbfgs_steps: L-BFGS iterations on the recurrence weights per sweep.
         init_arhmm_iters: EM iterations of the ARHMM fitted to the PCA states at initialisation.
         init_kmeans_iters: Lloyd iterations of the k-means segmentation that starts the ARHMM.
@@ -148,7 +152,7 @@ class SLDSGuide:
 
     model: SLDS
     num_samples: int = 4
-    newton_steps: int = 3
+    newton_steps: int = 2
     lbfgs_steps: int = 10
     init_arhmm_iters: int = 25
     init_kmeans_iters: int = 20
@@ -178,8 +182,7 @@ class SLDSGuide:
         w = valid.astype(x.dtype)
         val = jnp.sum(w * emission_log_lik(params, x, y))
         val += jnp.sum(marg * dynamics_log_lik(params, x))  # marg is zero at padded steps
-        trans = transition_log_probs(params, self.model.transitions.kind, x)
-        val += jnp.sum(jnp.where(pair > 0, pair * trans, 0.0))
+        val += transition_log_lik(params, self.model.transitions.kind, x, pair)
         return val - 0.5 * jnp.sum((1.0 - w)[:, None] * x**2)
 
     def _precision_blocks(self, params, x, marg, pair, valid):
@@ -189,21 +192,19 @@ class SLDSGuide:
         q_inv = jnp.linalg.inv(params.Q)
         q0_inv = jnp.linalg.inv(params.init_cov)
         c_s_c = params.C.T @ (params.C / params.obs_var[:, None])
-        diag = w[:, None, None] * c_s_c + (1.0 - w)[:, None, None] * jnp.eye(d)
-        diag = diag.at[0].add(jnp.einsum("k,kij->ij", marg[0], q0_inv))
-        diag = diag.at[1:].add(jnp.einsum("tk,kij->tij", marg[1:], q_inv))
+        k = marg.shape[-1]
+        # per-state blocks flattened to [K, D * D] so that each weighting by q(z_t) is one plain matmul
+        # (XLA's batched dot of tiny matrices is slow on CPU)
+        flat = lambda a: a.reshape(k, d * d)  # noqa: E731
+        blocks = lambda w, a: (w @ flat(a)).reshape(*w.shape[:-1], d, d)  # noqa: E731
         at_q_a = jnp.einsum("kji,kjl,klm->kim", params.A, q_inv, params.A)
-        diag = diag.at[:-1].add(jnp.einsum("tk,kij->tij", marg[1:], at_q_a))
-        lower = -jnp.einsum("tk,kij,kjl->til", marg[1:], q_inv, params.A)
+        diag = w[:, None, None] * c_s_c + (1.0 - w)[:, None, None] * jnp.eye(d)
+        diag = diag.at[0].add(blocks(marg[0], q0_inv))
+        diag = diag.at[1:].add(blocks(marg[1:], q_inv))
+        diag = diag.at[:-1].add(blocks(marg[1:], at_q_a))
+        lower = -blocks(marg[1:], q_inv @ params.A)
         if self.model.transitions.kind != "stationary":
-            # curvature of -sum_i q(z_{t-1}=i) logsumexp_j(logits_ij): R^T (diag(p_i) - p_i p_i^T) R
-            trans = transition_log_probs(params, self.model.transitions.kind, x)  # [T-1, K, K]
-            p = jnp.exp(trans)
-            row_w = jnp.sum(pair, axis=-1)  # [T-1, K] = q(z_{t-1} = i) at valid transitions
-            cov_logits = jnp.einsum("ti,tij->tj", row_w, p)[..., None] * jnp.eye(p.shape[-1]) - jnp.einsum(
-                "ti,tij,tik->tjk", row_w, p, p
-            )
-            diag = diag.at[:-1].add(jnp.einsum("jd,tjk,ke->tde", params.R, cov_logits, params.R))
+            diag = diag.at[:-1].add(transition_curvature(params, self.model.transitions.kind, x, pair))
         return diag, lower
 
     def _xstep(self, params, x, y, marg, pair, valid):
@@ -325,12 +326,22 @@ class SLDSGuide:
             return params._replace(trans_logits=jnp.log(counts / jnp.sum(counts, -1, keepdims=True)))
         k = params.log_init.shape[0]
         total = jnp.maximum(jnp.sum(pair), 1.0)
+        num_draws = xs.shape[1]  # xs [B, S, T, D]
+        # transition_log_lik with the sufficient statistics of its linear part taken out of the loop:
+        # only the normaliser needs every draw and step at each L-BFGS evaluation
+        row = jnp.sum(pair, axis=-1)[:, None]  # [B, 1, T-1, K]
+        col = jnp.sum(pair, axis=-2)  # [B, T-1, K]
+        col_x = jnp.einsum("btk,bstd->kd", col, xs[:, :, :-1]) / num_draws
+        col_n = jnp.sum(col, axis=(0, 1))
+        counts = jnp.sum(pair, axis=(0, 1))
 
         def loss(theta):
             log_p, R, r = theta
             pp = params._replace(trans_logits=log_p, R=R, r=r)
-            lp = transition_log_probs(pp, tr.kind, xs)  # [B, S, T-1, K, K]
-            fit = jnp.sum(jnp.where(pair[:, None] > 0, pair[:, None] * lp, 0.0)) / xs.shape[1]
+            fit = jnp.sum(R * col_x) + jnp.sum(r * col_n)
+            if tr.kind == "recurrent":
+                fit += jnp.sum(counts * log_p)
+            fit -= jnp.sum(row * transition_normaliser(pp, tr.kind, xs)) / num_draws
             prior = -0.5 * (jnp.sum(R**2) / tr.weight_scale**2 + jnp.sum(r**2) / tr.logit_scale**2)
             if tr.kind == "recurrent":
                 prior -= 0.5 * jnp.sum(log_p**2) / tr.logit_scale**2

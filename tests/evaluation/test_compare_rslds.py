@@ -80,15 +80,17 @@ def test_pointwise_log_likelihood_is_the_slds_with_z_enumerated(data):
     sites = slds().site_values(TRUE)
     pointwise = jax.jit(spec.pointwise_log_likelihood)(sites, spec.train_args)  # [B]
     assert pointwise.shape == (B,)
-    # the per-sequence forward algorithm of the SLDSGuide (an independent implementation)
-    exact = observed_log_likelihood(slds(), TRUE, spec.train_args[0], mask)
+    # the per-sequence forward algorithm of the SLDSGuide (an independent implementation); jitted,
+    # as below: eager numpyro and eager scans compile op by op, seconds each
+    exact = jax.jit(observed_log_likelihood, static_argnums=0)(slds(), TRUE, spec.train_args[0], mask)
     np.testing.assert_allclose(pointwise, exact, rtol=1e-12)
     # numpyro's funsor enumeration of the SLDS model itself: log p(x, θ) with z summed out, against
     # the comparison model's log joint (its factor) and the pointwise sum plus the log prior
     enumerated = float(enumerated_log_joint(slds())(sites, (spec.train_args[0], mask)))
     own = float(jax.jit(lambda v: log_density(spec.model, spec.train_args, {}, v)[0])(sites))
     assert own == pytest.approx(enumerated, rel=1e-11)
-    assert float(jnp.sum(pointwise) + slds().log_prior(TRUE)) == pytest.approx(enumerated, rel=1e-11)
+    log_prior = float(jax.jit(slds().log_prior)(TRUE))
+    assert float(jnp.sum(pointwise) + log_prior) == pytest.approx(enumerated, rel=1e-11)
     # and a padded sequence scores as its unpadded self
     short = jax.jit(spec.pointwise_log_likelihood)(sites, (train[4:5, :15], jnp.ones((1, 15), bool)))
     np.testing.assert_allclose(short[0], pointwise[4], rtol=1e-12)
@@ -150,13 +152,13 @@ def test_the_table_has_a_finite_row_per_algorithm(map_fits):
         assert row["compile_s"] > 0 and row["run_s"] > 0
         # held out: 3 sequences of 25 steps of a 2-D state with noise sd ~0.1: clearly positive
         assert row["heldout_ll"] > 20.0, row
-        # two MAP fits of the same model predict about equally well
+    # two MAP fits of the same model predict about equally well
     assert abs(rows[0]["ade"] - rows[1]["ade"]) < 0.5 * max(rows[0]["ade"], rows[1]["ade"])
 
 
-def test_forecast_ade_is_the_displacement_of_the_predictive_mean_in_metres():
-    # one state, x_t = x_{t-1} + b with (almost) no noise: a constant velocity; the predictive mean
-    # path from a context is then exact, and a wrong drift b' errs by h |b' - b| at future step h
+def test_forecast_ade_is_the_displacement_of_the_median_path_in_metres():
+    # one state, x_t = x_{t-1} + b with (almost) no noise: a constant velocity; the predicted path
+    # from a context is then exact, and a wrong drift b' errs by h |b' - b| at future step h
     model = MarginalARHMM(SLDS(1, 2, transitions=Transitions("stationary"), emissions=None, name="rslds"))
     steps, context = 8, 3
     drift = np.array([0.5, -0.2])
@@ -177,52 +179,72 @@ def test_forecast_ade_is_the_displacement_of_the_predictive_mean_in_metres():
             b=jnp.asarray(b)[None],
             Q=1e-12 * jnp.eye(2)[None],
         )
-        return {k: v[None] for k, v in model.slds.site_values(params).items()}  # one draw
+        # ten copies of one draw: every call below then has one shape (one compilation), and the
+        # pooled median of identical draws is that draw's
+        return {k: jnp.repeat(v[None], 10, 0) for k, v in model.slds.site_values(params).items()}
 
-    assert forecast_ade(model, sites(drift), obs, mask, context, scale) == pytest.approx(0.0, abs=1e-4)
+    def ade(draws, valid=mask):
+        return forecast_ade(model, draws, obs, valid, context, scale, forecast_samples=10)
+
+    assert ade(sites(drift)) == pytest.approx(0.0, abs=1e-4)
     off = np.array([0.1, 0.0])
     h = np.arange(1, steps - context + 1)
-    expected = float(np.mean(h * 0.1 * 3.0))  # every agent, every step: h |δ| metres
-    assert forecast_ade(model, sites(drift + off), obs, mask, context, scale) == pytest.approx(expected, rel=1e-4)
+    assert ade(sites(drift + off)) == pytest.approx(np.mean(h * 0.1 * 3.0), rel=1e-4)  # h |δ| metres
+    # the median path: one explosive draw (x_t = 2 x_{t-1}) among ten changes nothing (the mean path
+    # would be off by metres)
+    mixed = sites(drift)
+    mixed["rslds/dynamics/weights"] = mixed["rslds/dynamics/weights"].at[9, ..., :2].multiply(2.0)
+    assert ade(mixed) == pytest.approx(0.0, abs=1e-4)
     # masked future steps are not scored: agent 1 ends after step 5
-    short = mask.at[1, 6:].set(False)
     per_agent = [np.mean(h * 0.3), np.mean(h[:3] * 0.3)]
-    assert forecast_ade(model, sites(drift + off), obs, short, context, scale) == pytest.approx(
-        np.mean(per_agent), rel=1e-4
-    )
+    assert ade(sites(drift + off), mask.at[1, 6:].set(False)) == pytest.approx(np.mean(per_agent), rel=1e-4)
 
 
 def test_cli_compare_rslds_writes_the_table(tmp_path, monkeypatch):
     # the CLI's own wiring (scenes -> comparison_data -> run_comparison -> files), with the algorithms
-    # and their settings cut to what this test can afford (`navsds compare --model rslds` runs all five)
+    # and their settings cut to what this test can afford (`navsds compare --model rslds` runs all
+    # five): one algorithm, as the other rows run through the same wiring and the MAP fits run SVI
+    seen = {}
+
     def small(model, train, test, **kwargs):
-        run = partial(run_comparison, cavi_steps=5, svi_steps=200, num_checkpoints=2, num_draws=100)
-        return run(model, train, test, ["map_em", "svi_delta"], num_elbo_particles=50, **kwargs)
+        seen.update(kwargs.get("model_options") or {})
+        run = partial(run_comparison, cavi_steps=5, num_checkpoints=2, num_draws=100, num_elbo_particles=50)
+        return run(model, train, test, ["map_em"], **kwargs)
 
     monkeypatch.setattr(compare, "run_comparison", small)
     out = tmp_path / "cmp"
     assert main(["compare", "--model", "rslds", "--scenes", "2", "--out", str(out)]) == 0
     with (out / "compare_rslds.csv").open() as f:
         rows = list(csv.DictReader(f))
-    assert [r["algorithm"] for r in rows] == ["map_em", "svi_delta"]
-    for row in rows:
-        assert row["status"] == "ok", row
-        for col in ("compile_s", "run_s", "heldout_ll", "ade"):
-            assert math.isfinite(float(row[col])), (row["algorithm"], col)
+    assert [r["algorithm"] for r in rows] == ["map_em"]
+    for col in ("compile_s", "run_s", "loss_own", "neg_elbo_mc", "heldout_ll", "ade"):
+        assert math.isfinite(float(rows[0][col])), col
+    assert rows[0]["status"] == "ok" and 0.0 < float(rows[0]["ade"]) < 20.0  # metres over 8 s of walking
+    # comparison_data's options reached the builder (the ADE in metres needs the state's scale)
+    assert seen["num_states"] == 3 and len(seen["state_scale"]) == 4 and seen["recurrence_scale"] == 2.0
     md = (out / "compare_rslds.md").read_text()
-    assert "## Inference comparison: rslds" in md and all(f"| {r['algorithm']} |" in md for r in rows)
+    assert "## Inference comparison: rslds" in md and "| map_em |" in md
+    assert (out / "compare_rslds_elbo.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_comparison_data_splits_subsamples_and_scales():
     from navsds.datasets.synthetic import generate_scenes
 
-    (obs, mask), (test, test_mask), options = comparison_data(generate_scenes(2, 0), seed=0, agent_type="pedestrian")
-    assert obs.shape[1:] == (19, 4) and test.shape[1:] == (19, 4) and bool(mask.all()) and bool(test_mask.all())
+    scenes = generate_scenes(12, 0)
+    (obs, mask), (test, test_mask), options = comparison_data(scenes, seed=0, agent_type="pedestrian")
+    # 42 / 18 pedestrians in the split, a seeded 16 / 8 of them kept; every 10th step of 91
+    assert obs.shape == (16, 10, 4) and test.shape == (8, 10, 4) and bool(mask.all()) and bool(test_mask.all())
     # scaled to unit RMS of the training positions and velocities; step 0 at the agent's origin
     assert float(jnp.sqrt(jnp.mean(obs[..., :2] ** 2))) == pytest.approx(1.0, rel=1e-3)
     assert float(jnp.sqrt(jnp.mean(obs[..., 2:] ** 2))) == pytest.approx(1.0, rel=1e-3)
     np.testing.assert_allclose(obs[:, 0, :2], 0.0, atol=1e-9)
-    assert options["num_states"] == 3 and len(options["state_scale"]) == 4 and 1 <= options["context"] < 19
+    assert options["num_states"] == 3 and len(options["state_scale"]) == 4 and options["context"] == 2
+    again = comparison_data(scenes, seed=0, agent_type="pedestrian")[0][0]
+    np.testing.assert_array_equal(again, obs)  # seeded
+    (everything, _), _, _ = comparison_data(scenes, seed=0, agent_type="pedestrian", max_train=None, stride=5)
+    assert everything.shape == (42, 19, 4)
+    with pytest.raises(ValueError, match="max_train"):
+        comparison_data(scenes, seed=0, agent_type="pedestrian", max_train=0)
 
 
 def test_bad_input_raises_value_error_naming_it(data):
@@ -249,3 +271,9 @@ def test_bad_input_raises_value_error_naming_it(data):
     assert isinstance(rslds_spec(train).cavi_guide(True), SLDSGuide)
     with pytest.raises(ValueError, match="observed-state"):
         MarginalARHMM(SLDS(2, 2))
+    model, ones = MarginalARHMM(slds()), jnp.ones(test.shape[:2], bool)
+    draws = {k: v[None] for k, v in slds().site_values(TRUE).items()}
+    with pytest.raises(ValueError, match="context"):
+        forecast_ade(model, draws, test, ones, 0, jnp.ones(2))
+    with pytest.raises(ValueError, match="mask: every sequence"):
+        forecast_ade(model, draws, test, ones.at[0, 2].set(False), 3, jnp.ones(2))

@@ -9,9 +9,15 @@ import numpy as np
 import pytest
 
 from navsds.inference.cavi import CAVI
-from navsds.inference.guides.slds import SLDSGuide
-from navsds.inference.lds import LinearGaussianChain, kalman_smoother
-from navsds.models.slds import SLDS, SLDSParams, Transitions
+from navsds.inference.guides.slds import SLDSGuide, expected_dynamics_log_lik
+from navsds.inference.lds import (
+    LinearGaussianChain,
+    block_cholesky,
+    block_covariances,
+    block_sample,
+    kalman_smoother,
+)
+from navsds.models.slds import SLDS, SLDSParams, Transitions, dynamics_log_lik
 
 BENCH = Path("/work/shared/bench/rslds_small_recurrent.npz")
 
@@ -74,3 +80,39 @@ def test_recovers_a_known_rslds():
 
     rows, cols = linear_sum_assignment(-conf)
     assert conf[rows, cols].sum() / conf.sum() > 0.85
+
+
+def test_expected_dynamics_terms_equal_their_monte_carlo_average():
+    """E_q[log N(x_t | A_k x_{t-1} + b_k, Q_k)] in closed form (log density at the mean minus the trace
+    terms) against the average over 20,000 draws of a correlated Gaussian chain q(x), per state."""
+    rng = np.random.default_rng(3)
+    k, d, t = 3, 2, 6
+    g = rng.normal(size=(k, d, d))
+    p = SLDSParams(
+        log_init=jnp.zeros(k),
+        trans_logits=jnp.zeros((k, k)),
+        R=jnp.zeros((k, d)),
+        r=jnp.zeros(k),
+        init_mean=jnp.asarray(rng.normal(size=(k, d))),
+        init_cov=jnp.asarray(g @ np.swapaxes(g, 1, 2) + np.eye(d)),
+        A=jnp.asarray(rng.normal(size=(k, d, d))),
+        b=jnp.asarray(rng.normal(size=(k, d))),
+        Q=jnp.asarray(0.5 * g @ np.swapaxes(g, 1, 2) + 0.3 * np.eye(d)),
+        C=jnp.eye(d),
+        d=jnp.zeros(d),
+        obs_var=jnp.ones(d),
+    )
+    diag = np.broadcast_to(3.0 * np.eye(d), (t, d, d)).copy()
+    lower = np.broadcast_to(np.array([[-1.0, 0.4], [0.2, -0.8]]), (t - 1, d, d)).copy()
+    chol = block_cholesky(jnp.asarray(diag), jnp.asarray(lower))
+    mean = jnp.asarray(rng.normal(size=(t, d)))
+    cov, cross = block_covariances(chol)
+
+    @jax.jit
+    def both(key):
+        draws = block_sample(key, chol, mean, 20_000)  # [S, T, D]
+        terms = jax.vmap(lambda x: dynamics_log_lik(p, x))(draws)  # [S, T, K]
+        return expected_dynamics_log_lik(p, mean, cov, cross), terms.mean(0), terms.std(0) / np.sqrt(20_000)
+
+    exact, mc, se = both(jax.random.PRNGKey(0))
+    assert np.all(np.abs(np.asarray(exact - mc)) < 4 * np.asarray(se) + 1e-9)

@@ -12,7 +12,15 @@ from numpyro.contrib.funsor import config_enumerate, enum, log_density
 from numpyro.infer import Predictive
 
 from navsds.inference.guides.slds import SLDSGuide, observed_log_likelihood
-from navsds.models.slds import SLDS, Transitions, dynamics_log_lik, transition_log_probs
+from navsds.models.slds import (
+    SLDS,
+    Transitions,
+    dynamics_log_lik,
+    transition_curvature,
+    transition_log_lik,
+    transition_log_probs,
+    transition_normaliser,
+)
 
 
 def _params_fn(model):
@@ -62,6 +70,70 @@ def test_observed_state_likelihood_is_exact(kind):
         ),
         rtol=1e-12,
     )
+
+
+def _reference_logits(p, kind, x):
+    """[..., T-1, K, K] the transition logits straight from the definition (row i: z_{t-1} = i)."""
+    k = p.log_init.shape[0]
+    rec = x[..., :-1, :] @ p.R.T + p.r
+    if kind == "stationary":
+        return jnp.broadcast_to(p.trans_logits, (*rec.shape[:-1], k, k))
+    if kind == "recurrent_only":
+        return jnp.broadcast_to(rec[..., None, :], (*rec.shape[:-1], k, k))
+    return p.trans_logits + rec[..., None, :]
+
+
+def _reference_log_probs(p, kind, x):
+    return jax.nn.log_softmax(_reference_logits(p, kind, x), axis=-1)
+
+
+@pytest.mark.parametrize("kind", ["stationary", "recurrent", "recurrent_only"])
+def test_fast_transition_terms_equal_the_definition(kind):
+    """transition_log_probs / transition_normaliser / transition_log_lik (row and column sums and one
+    normaliser per row, with a hand-written gradient) equal log_softmax of the full logits, in value
+    and gradient; transition_curvature is the negative block-diagonal Hessian in x."""
+    model = SLDS(3, 2, emissions=None, transitions=Transitions(kind))
+    p = prior_params(model, 1)
+    p = p._replace(trans_logits=3.0 * jax.random.normal(jax.random.PRNGKey(2), (3, 3)))
+    if kind != "stationary":
+        p = p._replace(R=3.0 * jax.random.normal(jax.random.PRNGKey(3), (3, 2)), r=jnp.array([0.5, -1.0, 2.0]))
+    x = jax.random.normal(jax.random.PRNGKey(4), (2, 6, 2))
+    w = jax.random.uniform(jax.random.PRNGKey(5), (2, 5, 3, 3))
+    ref = _reference_log_probs(p, kind, x)
+    np.testing.assert_allclose(transition_log_probs(p, kind, x), ref, atol=1e-12)
+    np.testing.assert_allclose(
+        transition_normaliser(p, kind, x), jax.scipy.special.logsumexp(_reference_logits(p, kind, x), -1), rtol=1e-12
+    )
+    np.testing.assert_allclose(transition_log_lik(p, kind, x, w), jnp.sum(w * ref, axis=(-3, -2, -1)), rtol=1e-12)
+
+    def fast(theta, xx):
+        return jnp.sum(transition_log_lik(p._replace(trans_logits=theta[0], R=theta[1], r=theta[2]), kind, xx, w))
+
+    def slow(theta, xx):
+        return jnp.sum(w * _reference_log_probs(p._replace(trans_logits=theta[0], R=theta[1], r=theta[2]), kind, xx))
+
+    theta = (p.trans_logits, p.R, p.r)
+    for got, want in zip(jax.grad(fast, (0, 1))(theta, x), jax.grad(slow, (0, 1))(theta, x), strict=True):
+        for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+    one = lambda xx: jnp.sum(w[0] * _reference_log_probs(p, kind, xx))  # noqa: E731
+    hess = -jax.jacrev(jax.jacrev(one))(x[0])  # [6, 2, 6, 2]
+    blocks = jnp.stack([hess[t, :, t, :] for t in range(5)])
+    np.testing.assert_allclose(transition_curvature(p, kind, x[0], w[0]), blocks, rtol=1e-10, atol=1e-12)
+
+
+def test_recurrent_normaliser_is_exact_for_wide_logits():
+    """Logits spread over hundreds of nats (far past where a naive exp(logits) over- or underflows):
+    the shifted-exponential normaliser still equals logsumexp."""
+    model = SLDS(4, 2, emissions=None, transitions=Transitions("recurrent"))
+    p = prior_params(model, 0)
+    p = p._replace(
+        trans_logits=jnp.array([[300.0, -200.0, 0.0, 5.0]] * 4) * jnp.array([[1.0], [-1.0], [0.5], [0.1]]),
+        R=jnp.array([[150.0, 0.0], [0.0, -150.0], [60.0, 60.0], [0.0, 0.0]]),
+    )
+    x = 3.0 * jax.random.normal(jax.random.PRNGKey(0), (20, 2))
+    want = _reference_log_probs(p, "recurrent", x)
+    np.testing.assert_allclose(transition_log_probs(p, "recurrent", x), want, atol=1e-9)
 
 
 def test_observed_state_padding_is_exact():

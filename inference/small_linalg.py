@@ -1,0 +1,125 @@
+"""Cholesky factors and triangular solves of batches of small matrices, unrolled over their static
+size D: the per-step linear algebra of the Laplace step (D = 4 states) and of the 2-D mixture fits.
+
+Why not ``jnp.linalg.cholesky`` / ``solve_triangular``: on CPU, XLA runs a batch of small matrices
+through a general loop per call. A [300, 4, 4] Cholesky inside a ``lax.scan`` step measured ~0.3 ms,
+so a block-tridiagonal factorisation of 300 sequences x 91 steps took 30 ms; written out element by
+element, the D (D + 1) / 2 entries are elementwise operations over the batch that XLA fuses into a
+few kernels. Above :data:`MAX_UNROLLED` the code size grows as D^3 and the library routines are used.
+
+All functions take any leading batch shape (broadcast) and follow the library routines' conventions:
+a matrix that is not positive definite gives NaN entries, never an exception.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax.scipy.linalg import solve_triangular
+
+#: Largest D written out element by element.
+MAX_UNROLLED = 8
+
+
+def _stack(rows: list[list[jax.Array]]) -> jax.Array:
+    return jnp.stack([jnp.stack(row, axis=-1) for row in rows], axis=-2)
+
+
+def cholesky(a: jax.Array) -> jax.Array:
+    """[..., D, D] lower Cholesky factor L of symmetric positive-definite ``a`` (a = L L^T; only the
+    lower triangle of ``a`` is read, as ``jnp.linalg.cholesky``)."""
+    d = a.shape[-1]
+    if d > MAX_UNROLLED:
+        return jnp.linalg.cholesky(a)
+    lo: list[list[jax.Array | None]] = [[None] * d for _ in range(d)]
+    for j in range(d):
+        diag = a[..., j, j]
+        for k in range(j):
+            diag = diag - lo[j][k] ** 2
+        lo[j][j] = jnp.sqrt(diag)
+        for i in range(j + 1, d):
+            entry = a[..., i, j]
+            for k in range(j):
+                entry = entry - lo[i][k] * lo[j][k]
+            lo[i][j] = entry / lo[j][j]
+    zero = jnp.zeros_like(lo[0][0])
+    return _stack([[lo[i][j] if j <= i else zero for j in range(d)] for i in range(d)])
+
+
+def lower_solve(factor: jax.Array, b: jax.Array) -> jax.Array:
+    """``factor^-1 b`` for lower-triangular ``factor`` [..., D, D] and ``b`` [..., D, M] (forward
+    substitution; batch dimensions broadcast)."""
+    d = factor.shape[-1]
+    if d > MAX_UNROLLED:
+        shape = jnp.broadcast_shapes(factor.shape[:-2], b.shape[:-2])
+        f = jnp.broadcast_to(factor, (*shape, d, d))
+        return solve_triangular(f, jnp.broadcast_to(b, (*shape, *b.shape[-2:])), lower=True)
+    rows: list[jax.Array] = []
+    for i in range(d):
+        row = b[..., i, :]
+        for k in range(i):
+            row = row - factor[..., i, k, None] * rows[k]
+        rows.append(row / factor[..., i, i, None])
+    return jnp.stack(rows, axis=-2)
+
+
+def lower_transpose_solve(factor: jax.Array, b: jax.Array) -> jax.Array:
+    """``factor^-T b`` for lower-triangular ``factor`` [..., D, D] and ``b`` [..., D, M] (back
+    substitution with the transpose; batch dimensions broadcast)."""
+    d = factor.shape[-1]
+    if d > MAX_UNROLLED:
+        shape = jnp.broadcast_shapes(factor.shape[:-2], b.shape[:-2])
+        f = jnp.broadcast_to(factor, (*shape, d, d))
+        return solve_triangular(f, jnp.broadcast_to(b, (*shape, *b.shape[-2:])), lower=True, trans="T")
+    rows: list[jax.Array | None] = [None] * d
+    for i in reversed(range(d)):
+        row = b[..., i, :]
+        for k in range(i + 1, d):
+            row = row - factor[..., k, i, None] * rows[k]
+        rows[i] = row / factor[..., i, i, None]
+    return jnp.stack(rows, axis=-2)
+
+
+def matmul(a: jax.Array, b: jax.Array) -> jax.Array:
+    """``a @ b`` for ``a`` [..., M, K] and ``b`` [..., K, N] (batch dimensions broadcast), written out
+    entry by entry when M, K and N are all at most :data:`MAX_UNROLLED`: a batched ``dot_general`` of
+    tiny matrices inside a ``lax.scan`` step costs ~100 us on CPU, the unrolled products ~nothing."""
+    m, k, n = a.shape[-2], a.shape[-1], b.shape[-1]
+    if max(m, k, n) > MAX_UNROLLED:
+        return jnp.matmul(a, b)
+    entries = [[sum(a[..., i, q] * b[..., q, j] for q in range(k)) for j in range(n)] for i in range(m)]
+    return _stack(entries)
+
+
+def matvec(a: jax.Array, v: jax.Array) -> jax.Array:
+    """``a @ v`` for ``a`` [..., M, K] and ``v`` [..., K] (unrolled as :func:`matmul`)."""
+    return matmul(a, v[..., None])[..., 0]
+
+
+def lower_inverse(factor: jax.Array) -> jax.Array:
+    """[..., D, D] inverse of lower-triangular ``factor`` (itself lower triangular)."""
+    eye = jnp.eye(factor.shape[-1], dtype=factor.dtype)
+    return lower_solve(factor, jnp.broadcast_to(eye, factor.shape))
+
+
+def vector_lower_solve(factor: jax.Array, b: jax.Array) -> jax.Array:
+    """``factor^-1 b`` for ``b`` [..., D] (one right-hand side per batch element)."""
+    return lower_solve(factor, b[..., None])[..., 0]
+
+
+def vector_lower_transpose_solve(factor: jax.Array, b: jax.Array) -> jax.Array:
+    """``factor^-T b`` for ``b`` [..., D]."""
+    return lower_transpose_solve(factor, b[..., None])[..., 0]
+
+
+__all__ = [
+    "MAX_UNROLLED",
+    "cholesky",
+    "lower_inverse",
+    "lower_solve",
+    "lower_transpose_solve",
+    "matmul",
+    "matvec",
+    "vector_lower_solve",
+    "vector_lower_transpose_solve",
+]
