@@ -23,6 +23,13 @@ held-out futures of the same agents (ADE, FDE, NCE, NLL and the Monte Carlo HDR 
 ``--draws`` draws per agent-step), unit "evaluation"; no reference library computes the same
 metrics, so its baseline fields are null. The first call (compilation included) is ``compile_s``.
 
+Case "table1": the whole Table 1 run (:func:`navsds.evaluation.experiments.table1.run_table1`, the
+``navsds table1`` default configuration) on ``--table1-data`` (default: the shared WOMD proto and
+JSON, nuScenes and Argoverse 2 motion-forecasting folders), wall-clock: reading the scenes, then
+every model fit and scoring (compilations included: each fit compiles anew), per model from the
+runner's ``on_model`` callback, unit "table". No reference implementation of the whole protocol is
+available (the paper's code is not released), so its baseline fields are null.
+
 Prints one JSON line per case. ``--threads 1`` (default) pins BLAS and XLA to one thread for both libraries,
 as bench/mixtures.py does (see bench/README.md).
 """
@@ -48,7 +55,21 @@ def parse_args() -> argparse.Namespace:
     ap.add_argument("--repeats", type=int, default=3, help="timed navsds calls (median quoted)")
     ap.add_argument("--baseline-fits", type=int, default=20, help="clouds fitted by sklearn (time extrapolated)")
     ap.add_argument("--chunk", type=int, default=None, help="agents per chunk (default: summarise_samples')")
-    ap.add_argument("--cases", default="summarise,evaluate", help="comma-separated: summarise, evaluate")
+    ap.add_argument("--cases", default="summarise,evaluate", help="comma-separated: summarise, evaluate, table1")
+    ap.add_argument(
+        "--table1-data",
+        nargs="+",
+        default=[
+            f"../shared/data/{name}"
+            for name in (
+                "womd_scenario_proto",
+                "womd_gpudrive_json",
+                "nuscenes_mini_scenarionet",
+                "argoverse2/motion_forecasting",
+            )
+        ],
+        help="scenes of the table1 case (files, folders, globs)",
+    )
     ap.add_argument("--draws", type=int, default=2000, help="Monte Carlo draws per agent-step (evaluate)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--float32", action="store_true", help="run navsds in float32 (sklearn stays float64)")
@@ -113,6 +134,19 @@ def sklearn_fit(points: np.ndarray, k: int, iters: int, seed: int):
 
 
 def main(args: argparse.Namespace) -> None:
+    cases = args.cases.split(",")
+    unknown = set(cases) - {"summarise", "evaluate", "table1"}
+    if unknown:
+        raise SystemExit(f"--cases: unknown case(s) {sorted(unknown)}; choose from summarise, evaluate, table1")
+    if "summarise" in cases or "evaluate" in cases:
+        summarise_cases(args, cases)
+    if "table1" in cases:
+        if args.float32:
+            raise SystemExit("--cases table1 runs in float64 (as navsds table1 does); drop --float32")
+        print(json.dumps(table1_case(args)), flush=True)
+
+
+def summarise_cases(args: argparse.Namespace, cases: list[str]) -> None:
     rng = np.random.default_rng(args.seed)
     a, s, h, k = args.agents, args.samples, args.steps, args.components
     dtype = jnp.float32 if args.float32 else jnp.float64
@@ -185,7 +219,6 @@ def main(args: argparse.Namespace) -> None:
         row["baseline_error"] = baseline_error
     if not finite:
         row["navsds_error"] = "the summary has non-finite values"
-    cases = args.cases.split(",")
     if "summarise" in cases:
         print(json.dumps(row), flush=True)
     if "evaluate" in cases:
@@ -222,6 +255,61 @@ def evaluate_case(args: argparse.Namespace, mix: TrajectoryMixture, truth: jax.A
         "baseline_s": None,
         "speedup": None,
         "overall": {name: round(v, 4) for name, v in report.overall.items()},
+    }
+
+
+def table1_case(args: argparse.Namespace) -> dict:
+    """Wall-clock of the whole Table 1 run on ``args.table1_data`` (see the module docstring)."""
+    import tempfile
+
+    from navsds.datasets.sources import iter_scenes
+    from navsds.evaluation.experiments.table1 import Table1Config, run_table1
+
+    t0 = time.perf_counter()
+    scenes = list(iter_scenes(args.table1_data))
+    read_s = time.perf_counter() - t0
+    config = Table1Config(seed=args.seed)
+    marks: list[tuple[str, float]] = []
+    with tempfile.TemporaryDirectory() as out:
+        t0 = time.perf_counter()
+        result = run_table1(
+            scenes,
+            out,
+            config,
+            progress=False,
+            on_model=lambda kind, model: marks.append((f"{kind}/{model}", time.perf_counter())),
+        )
+        total_s = time.perf_counter() - t0
+    ends = [t for _, t in marks[1:]] + [t0 + total_s]
+    per_model = {name: round(end - start, 1) for (name, start), end in zip(marks, ends, strict=True)}
+    ade = {
+        f"{r['agent_type']}/{r['model']}": round(r["value"], 3)
+        for r in result.rows
+        if r["metric"] == "ADE" and r["horizon"] == "paper"
+    }
+    return {
+        "bench": "evaluation",
+        "case": "table1",
+        "data": args.table1_data,
+        "scenes": len(scenes),
+        "counts": result.counts,
+        "models": list(config.models),
+        "agent_types": list(config.agent_types),
+        "rslds_states": config.num_states,
+        "samples": config.num_samples,
+        "dtype": "float64",
+        "threads": args.threads or "default",
+        "load_avg": round(os.getloadavg()[0], 1),
+        "read_s": round(read_s, 2),
+        "navsds_s": round(total_s, 1),
+        "unit": "table",
+        "compile_s": None,
+        "compile_note": "every model's fit compiles anew and its compilation is inside navsds_s and per_model_s",
+        "per_model_s": per_model,
+        "baseline": None,
+        "baseline_s": None,
+        "speedup": None,
+        "ade_paper_horizon": ade,
     }
 
 

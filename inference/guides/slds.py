@@ -576,11 +576,14 @@ class SLDSGuide:
     def bind(self, state: SLDSState):
         """A numpyro guide with the model's signature: Delta at the point parameters and, for the
         latent-state model, the whole path ``x`` [T, B, D] (the model's scanned site, time first) drawn
-        from q(x) with its exact log density (:class:`GaussianChain`). z is left to the model
-        (summed out by ``numpyro.contrib.funsor.log_density`` under ``enum``, or drawn from its prior
-        given x by ``Predictive``). Not ``numpyro.infer.TraceEnum_ELBO``: in numpyro 0.22 it has no
-        elimination of the markov time dimension of a ``scan``-enumerated site and silently returns a
-        wrong value (a 3-step HMM: -27.74 against the exact -23.96, which ``log_density`` matches)."""
+        from q(x) with its exact log density (:class:`GaussianChain`). z is left to the model: drawn
+        from its prior given x by ``Predictive``, or given explicitly to ``handlers.substitute``
+        (tested: with one state every draw scores exactly the guide's ELBO). Summing z out under
+        ``numpyro.contrib.funsor.enum`` works for the observed-state model, but with a substituted
+        latent path numpyro 0.22's scan refuses the enumerated shapes ("nested scan ... not
+        supported"). Not ``numpyro.infer.TraceEnum_ELBO`` either: it has no elimination of the markov
+        time dimension of a ``scan``-enumerated site and silently returns a wrong value (a 3-step HMM:
+        -27.74 against the exact -23.96, which ``log_density`` matches)."""
         model = self.model
         sites = model.site_values(state.params)
 
@@ -602,16 +605,22 @@ class GaussianChain(dist.Distribution):
     support = dist.constraints.real
 
     def __init__(self, mean: jax.Array, chol: BlockCholesky, time_first: bool = False):
-        self.mean, self.chol, self.time_first = mean, chol, time_first
+        # stored as ``loc``: numpyro's Distribution.mean is a read-only property
+        self.loc, self.chol, self.time_first = mean, chol, time_first
         shape = (mean.shape[1], mean.shape[0], mean.shape[2]) if time_first else mean.shape
         super().__init__(batch_shape=(), event_shape=shape)
+
+    @property
+    def mean(self) -> jax.Array:
+        """The mean path in the value layout ([B, T, D], or [T, B, D] with ``time_first``)."""
+        return jnp.swapaxes(self.loc, 0, 1) if self.time_first else self.loc
 
     def sample(self, key, sample_shape=()):
         """Draws ``[*sample_shape, *event_shape]`` (every sequence's whole path), by block-tridiagonal
         back-substitution (:func:`~navsds.inference.lds.block_sample`)."""
         n = int(jnp.prod(jnp.array(sample_shape))) if sample_shape else 1
-        keys = jax.random.split(key, self.mean.shape[0])
-        draws = jax.vmap(lambda k, c, m: block_sample(k, c, m, n))(keys, self.chol, self.mean)  # [B, n, T, D]
+        keys = jax.random.split(key, self.loc.shape[0])
+        draws = jax.vmap(lambda k, c, m: block_sample(k, c, m, n))(keys, self.chol, self.loc)  # [B, n, T, D]
         draws = jnp.moveaxis(draws, 1, 0)
         if self.time_first:
             draws = jnp.swapaxes(draws, 1, 2)
@@ -620,12 +629,12 @@ class GaussianChain(dist.Distribution):
     def log_prob(self, value):
         """log N(value | mean, J^-1) summed over the batch: one event, so a scalar per sample."""
         v = jnp.swapaxes(value, -3, -2) if self.time_first else value
-        resid = v - self.mean
+        resid = v - self.loc
         # ||L^T (x - m)||^2 block by block: L_t^T r_t + L_{t+1,t}^T r_{t+1}
         lt_r = jnp.einsum("...btji,...btj->...bti", self.chol.diag, resid)
         lt_r = lt_r.at[..., :-1, :].add(jnp.einsum("...btji,...btj->...bti", self.chol.lower, resid[..., 1:, :]))
         logdet = jax.vmap(block_logdet)(self.chol)
-        n = self.mean.size
+        n = self.loc.size
         return -0.5 * jnp.sum(lt_r**2, axis=(-3, -2, -1)) + 0.5 * jnp.sum(logdet) - 0.5 * n * _LOG_2PI
 
 

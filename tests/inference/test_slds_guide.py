@@ -7,6 +7,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from numpyro import handlers
+from numpyro.infer.util import log_density
 
 from navsds.inference.cavi import CAVI
 from navsds.inference.guides.slds import SLDSGuide, expected_dynamics_log_lik
@@ -22,7 +24,9 @@ from navsds.models.slds import SLDS, SLDSParams, Transitions, dynamics_log_lik
 BENCH = Path("/work/shared/bench/rslds_small_recurrent.npz")
 
 
-def test_single_state_laplace_step_is_the_kalman_smoother():
+def _single_state_case():
+    """A one-state SLDS (a linear-Gaussian chain) with point parameters, data y [2, 9, 3], and the
+    guide's state after one Laplace step at those parameters (exact: q(x) is the posterior)."""
     rng = np.random.default_rng(0)
     d, n, t = 2, 3, 9
     a = 0.9 * np.linalg.qr(rng.normal(size=(d, d)))[0]
@@ -44,6 +48,11 @@ def test_single_state_laplace_step_is_the_kalman_smoother():
     guide = SLDSGuide(SLDS(1, d, n, transitions=Transitions("stationary")), fixed_params=True)
     # jitted: eager dispatch of the Newton / smoother scans costs more than compiling them
     state = jax.jit(lambda k: guide.update(guide.init_from_params(k, p, y), y))(jax.random.PRNGKey(0))
+    return p, y, guide, state
+
+
+def test_single_state_laplace_step_is_the_kalman_smoother():
+    p, y, guide, state = _single_state_case()
     chain = LinearGaussianChain(p.init_mean[0], p.init_cov[0], p.A[0], p.b[0], p.Q[0], p.C, p.d, jnp.diag(p.obs_var))
     seq_elbo = jax.jit(guide.sequence_elbo)(state, y)
     smoother = jax.jit(kalman_smoother)
@@ -54,6 +63,24 @@ def test_single_state_laplace_step_is_the_kalman_smoother():
         np.testing.assert_allclose(state.x_cross[b], ks.cross, atol=1e-10)
         # q(x) is the exact posterior, so the ELBO is the exact marginal likelihood
         np.testing.assert_allclose(seq_elbo[b], ks.log_likelihood, rtol=1e-10)
+
+
+def test_bound_guide_scores_the_guides_elbo_in_numpyro():
+    """bind(state) as a numpyro guide (Deltas at the parameters, the Gaussian chain q(x)) against the
+    model's own log density: with one state q(x) is the exact posterior, so every single draw of
+    log p(y, x, θ) - log q(x, θ) is log p(y, θ), the guide's ELBO, exactly (any error in the chain's
+    sampling, log density or time-first layout would make the draws differ)."""
+    _, y, guide, state = _single_state_case()
+    elbo = jax.jit(guide.elbo)(state, y)
+    bound = guide.bind(state)
+    name = guide.model.name
+    for seed in range(3):
+        trace = handlers.trace(handlers.seed(bound, seed)).get_trace(y)
+        values = {site: v["value"] for site, v in trace.items() if v["type"] == "sample"}
+        log_q = sum(jnp.sum(v["fn"].log_prob(v["value"])) for v in trace.values() if v["type"] == "sample")
+        values[f"{name}/z"] = jnp.zeros((y.shape[1], y.shape[0]), int)  # the only state: log p(z) = 0
+        log_p, _ = log_density(handlers.substitute(guide.model, data=values), (y,), {}, {})
+        np.testing.assert_allclose(log_p - log_q, elbo, rtol=1e-10)
 
 
 @pytest.mark.slow
