@@ -112,13 +112,12 @@ def block_covariances(chol: BlockCholesky) -> tuple[jax.Array, jax.Array]:
     Sigma_{t+1,t} = -Sigma_{t+1,t+1} L_{t+1,t} L_t^{-1} and
     Sigma_{t,t} = L_t^{-T} (L_t^{-1} - L_{t+1,t}^T Sigma_{t+1,t}).
     """
-    inv_lower = lower_inverse
-    l_inv_last = inv_lower(chol.diag[-1])
+    l_inv_last = lower_inverse(chol.diag[-1])
     cov_last = matmul(l_inv_last.T, l_inv_last)
 
     def step(cov_next, inputs):
         l_t, off = inputs
-        l_inv = inv_lower(l_t)
+        l_inv = lower_inverse(l_t)
         cross = -matmul(matmul(cov_next, off), l_inv)  # Cov(x_{t+1}, x_t)
         cov = matmul(l_inv.T, l_inv - matmul(off.T, cross))
         cov = 0.5 * (cov + cov.T)

@@ -25,6 +25,13 @@ def _stack(rows: list[list[jax.Array]]) -> jax.Array:
     return jnp.stack([jnp.stack(row, axis=-1) for row in rows], axis=-2)
 
 
+def _broadcast_batch(factor: jax.Array, b: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``factor`` [..., D, D] and ``b`` [..., D, M] with their batch dimensions broadcast to one
+    shape (``solve_triangular`` does not broadcast them)."""
+    shape = jnp.broadcast_shapes(factor.shape[:-2], b.shape[:-2])
+    return jnp.broadcast_to(factor, (*shape, *factor.shape[-2:])), jnp.broadcast_to(b, (*shape, *b.shape[-2:]))
+
+
 def cholesky(a: jax.Array) -> jax.Array:
     """[..., D, D] lower Cholesky factor L of symmetric positive-definite ``a`` (a = L L^T; only the
     lower triangle of ``a`` is read, as ``jnp.linalg.cholesky``)."""
@@ -51,9 +58,7 @@ def lower_solve(factor: jax.Array, b: jax.Array) -> jax.Array:
     substitution; batch dimensions broadcast)."""
     d = factor.shape[-1]
     if d > MAX_UNROLLED:
-        shape = jnp.broadcast_shapes(factor.shape[:-2], b.shape[:-2])
-        f = jnp.broadcast_to(factor, (*shape, d, d))
-        return solve_triangular(f, jnp.broadcast_to(b, (*shape, *b.shape[-2:])), lower=True)
+        return solve_triangular(*_broadcast_batch(factor, b), lower=True)
     rows: list[jax.Array] = []
     for i in range(d):
         row = b[..., i, :]
@@ -68,9 +73,7 @@ def lower_transpose_solve(factor: jax.Array, b: jax.Array) -> jax.Array:
     substitution with the transpose; batch dimensions broadcast)."""
     d = factor.shape[-1]
     if d > MAX_UNROLLED:
-        shape = jnp.broadcast_shapes(factor.shape[:-2], b.shape[:-2])
-        f = jnp.broadcast_to(factor, (*shape, d, d))
-        return solve_triangular(f, jnp.broadcast_to(b, (*shape, *b.shape[-2:])), lower=True, trans="T")
+        return solve_triangular(*_broadcast_batch(factor, b), lower=True, trans="T")
     rows: list[jax.Array | None] = [None] * d
     for i in reversed(range(d)):
         row = b[..., i, :]
