@@ -10,7 +10,11 @@ the cost of a call that was not preempted.
 
 - navsds: ``jax.jit(OcclusionPolygons.hidden)`` one frame per call (device arrays in, block until
   ready; ``navsds_numpy_io_s`` adds the numpy -> device -> numpy copies a caller without JAX
-  arrays pays), and ``hidden_over_time`` over ``--frames`` frames per call.
+  arrays pays), and ``hidden_over_time`` over ``--frames`` frames per call, ``--calls`` calls back to
+  back per round: a round of shapely is ``--frames`` frames back to back, so both are timed warm, on
+  the same footing. The first batched call of a round runs on caches and a core that the other cases
+  left cold; it is reported apart (``navsds_first_call_s``, median over rounds): measured 1.4-1.6x
+  the warm calls' time.
 - shapely (the baseline, float64): shapely 2 used vectorised, which is its fastest fair use:
   the same polygons as :func:`~navsds.models.visibility.shapely_polygons` (tangent corners = the
   ego's neighbours on the convex hull of the ego and the box) built with one call per step for all
@@ -101,6 +105,7 @@ def main() -> None:
     parser.add_argument("--points", type=int, default=200)
     parser.add_argument("--frames", type=int, default=100, help="frames per round, and per call in the batched case")
     parser.add_argument("--repeats", type=int, default=15, help="rounds (the median and the fastest are reported)")
+    parser.add_argument("--calls", type=int, default=10, help="batched calls back to back per round")
     parser.add_argument("--reach", type=float, default=20.0)
     parser.add_argument("--x64", action="store_true", help="JAX in double precision (default: JAX's float32)")
     parser.add_argument("--threads", type=int, default=1, help="XLA CPU threads (0: XLA's default)")
@@ -151,7 +156,7 @@ def main() -> None:
     cases = {
         "navsds_one": lambda: _per_frame(lambda i: jax.block_until_ready(one(*device[i])), n),
         "navsds_numpy_io": lambda: _per_frame(lambda i: np.asarray(one(ego[i], boxes[i], valid[i], points[i])), n),
-        "navsds_many": lambda: [_time(lambda: jax.block_until_ready(many(*stacked))) / n],
+        "navsds_many": lambda: [_time(lambda: jax.block_until_ready(many(*stacked))) / n for _ in range(args.calls)],
         "shapely": lambda: _per_frame(lambda i: shapely_frame(ego[i], boxes[i], points[i], valid[i], args.reach), n),
         "shapely_loop": lambda: _per_frame(
             lambda i: shapely_hidden(ego[i], boxes[i], points[i], valid[i], args.reach), min(n, 20)),
@@ -159,9 +164,11 @@ def main() -> None:
     load_before = os.getloadavg()
     times = {k: [] for k in cases}  # per round: seconds per frame
     best_call = dict.fromkeys(cases, np.inf)  # the fastest single call: under load, the cost without preemption
+    first_call = {k: [] for k in cases}  # per round: the first call's seconds per frame
     for _ in range(args.repeats):
         for k, fn in cases.items():
             calls = fn()
+            first_call[k].append(calls[0])
             times[k].append(statistics.fmean(calls))
             best_call[k] = min(best_call[k], min(calls))
     med = {k: statistics.median(v) for k, v in times.items()}
@@ -181,7 +188,8 @@ def main() -> None:
     rows = [("one frame per call", compile_one, "navsds_one",
              {"navsds_best_call_s": best_call["navsds_one"], "navsds_numpy_io_s": med["navsds_numpy_io"],
               "speedup_best_call": best_call["shapely"] / best_call["navsds_one"]}),
-            (f"{n} frames per call", compile_many, "navsds_many", {})]
+            (f"{n} frames per call", compile_many, "navsds_many",
+             {"calls_per_round": args.calls, "navsds_first_call_s": statistics.median(first_call["navsds_many"])})]
     for case, compile_s, key, extra in rows:
         print(json.dumps({"case": case, **common, "compile_s": compile_s, "navsds_s": med[key],
                           "navsds_min_s": fastest[key], **extra, "speedup": med["shapely"] / med[key],

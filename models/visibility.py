@@ -163,46 +163,56 @@ def _polygon(ego: jax.Array, box: jax.Array, reach: float) -> tuple[jax.Array, j
 
     Written for ``vmap`` over boxes: the four corners are unrolled, so every quantity becomes a [K]
     array and the whole construction is elementwise (an argmax and a gather over an axis of 4 cost
-    XLA more than the arithmetic). The optimisation barriers make XLA compute the corners and the
-    tangent indices once per box: without them it inlines them into each of the ten vertex
-    coordinates, and into the point-edge tests downstream, and repeats the work there (measured: the
-    construction of 5000 boxes 1.5-2x slower without them, a 100-frame batch 15-30 %)."""
-    corners = jax.lax.optimization_barrier(box_corners(box))  # [4, 2] counter-clockwise
-    xs, ys = [corners[j, 0] for j in range(4)], [corners[j, 1] for j in range(4)]
-    rel = [jnp.stack([xs[j] - ego[0], ys[j] - ego[1]]) for j in range(4)]
+    XLA more than the arithmetic). Everything is computed relative to the ego: the tangent tests, the
+    test that the ego is outside the box and the far points all come from the corners' offsets, with
+    one cosine and sine per box and no division. The optimisation barriers make XLA compute the
+    corners and the tangent indices once per box: without them it inlines them into each of the ten
+    vertex coordinates, and into the point-edge tests downstream, and repeats the work there
+    (measured: the construction of 5000 boxes 1.5-2x slower without them, a 100-frame batch 15-30 %)."""
+    c, s = jnp.cos(box[2]), jnp.sin(box[2])
+    half_l, half_w = 0.5 * box[3], 0.5 * box[4]
+    ox, oy = box[0] - ego[0], box[1] - ego[1]
+    signs = ((-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0))  # counter-clockwise, as box_corners
+    xs = [ox + c * (sx * half_l) - s * (sy * half_w) for sx, sy in signs]  # corner - ego, metres
+    ys = [oy + s * (sx * half_l) + c * (sy * half_w) for sx, sy in signs]
+    xs, ys = jax.lax.optimization_barrier((xs, ys))
     # The left tangent corner L has every other corner on its right (clockwise): cross(rel_L, rel_j) <= 0.
     # Seen from outside a convex box the angular span is below pi, so exactly one corner (up to ties on
-    # a sight line through two corners) has all four crosses of one sign.
-    cross = [[cross2(rel[i], rel[j]) for j in range(4)] for i in range(4)]
-    # The diagonal is skipped, not trusted to be 0: under jit XLA may fuse a*b - c*d into an FMA,
-    # which leaves a rounding residue of either sign on cross(r, r).
+    # a sight line through two corners) has all four crosses of one sign. The six crosses i < j are
+    # computed once (cross(j, i) = -cross(i, j)); the diagonal is never used, not trusted to be 0:
+    # under jit XLA may fuse a*b - c*d into an FMA, which leaves a rounding residue of either sign.
+    upper = {(i, j): xs[i] * ys[j] - ys[i] * xs[j] for i in range(4) for j in range(i + 1, 4)}
+
+    def cross(i: int, j: int) -> jax.Array:
+        return upper[i, j] if i < j else -upper[j, i]
+
     others = [[j for j in range(4) if j != i] for i in range(4)]
-    is_left = [functools.reduce(operator.and_, [cross[i][j] <= 0.0 for j in others[i]]) for i in range(4)]
-    is_right = [functools.reduce(operator.and_, [cross[i][j] >= 0.0 for j in others[i]]) for i in range(4)]
+    is_left = [functools.reduce(operator.and_, [cross(i, j) <= 0.0 for j in others[i]]) for i in range(4)]
+    is_right = [functools.reduce(operator.and_, [cross(i, j) >= 0.0 for j in others[i]]) for i in range(4)]
+    # The ego is strictly outside the convex box iff it is strictly right of some counter-clockwise
+    # edge i -> i+1, and cross(v_{i+1} - v_i, ego - v_i) = cross(rel_i, rel_{i+1}).
+    outside = functools.reduce(operator.or_, [cross(i, (i + 1) % 4) < 0.0 for i in range(4)])
     left, right = jax.lax.optimization_barrier((_first_true(is_left), _first_true(is_right)))
     # Counter-clockwise from L to R runs along the faces the ego sees: two or three corners.
     near = (right - left) % 4 + 1
     # x and y apart, not [2]-vectors: with vectors (and jnp.linalg.norm, a reduction) a batch of frames
     # measured about 25 % slower
+
     def corner(index: jax.Array) -> tuple[jax.Array, jax.Array]:
         return _take(xs, index), _take(ys, index)
 
     def far(x: jax.Array, y: jax.Array) -> tuple[jax.Array, jax.Array]:
-        dx, dy = x - ego[0], y - ego[1]
-        norm = jnp.sqrt(dx * dx + dy * dy)
-        return x + reach * dx / norm, y + reach * dy / norm
+        # the corner pushed `reach` metres further along its sight line from the ego
+        scale = 1.0 + reach * jax.lax.rsqrt(x * x + y * y)
+        return scale * x, scale * y
 
     v0, v1 = corner(left), corner((left + 1) % 4)
     v2 = tuple(jnp.where(near == 3, u, w) for u, w in zip(corner((left + 2) % 4), v1, strict=True))
-    vertices = jnp.stack([jnp.stack(v) for v in (v0, v1, v2, far(*corner(right)), far(*v0))])
+    relative = jnp.stack([jnp.stack(v) for v in (v0, v1, v2, far(*corner(right)), far(*v0))])
     edge_valid = jnp.array([True, False, True, True, True]) | (near == 3)
     # The box must have an area and the ego must be outside it, or there is no shadow to speak of.
-    c, s = jnp.cos(box[2]), jnp.sin(box[2])
-    d = ego - box[:2]
-    along, across = c * d[0] + s * d[1], -s * d[0] + c * d[1]
-    outside = (jnp.abs(along) > 0.5 * box[3]) | (jnp.abs(across) > 0.5 * box[4])
     ok = (box[3] > 0) & (box[4] > 0) & outside & (near >= 2) & (near <= 3)
-    return vertices, edge_valid, ok
+    return relative + ego, edge_valid, ok
 
 
 def occlusion_polygons(ego: jax.Array, boxes: jax.Array, valid: jax.Array | None = None,
