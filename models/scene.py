@@ -94,6 +94,8 @@ class SceneTruth(NamedTuple):
         new: [P] bool, not seen at step 0 (the candidates for the hidden slots).
         visible: [P, T] bool, reported in a slot's observation model: new, existing, valid, visible.
         object_index: [T, N] int, the scene agent behind each object row, -1 for padding.
+        object_coasted: [T, N] bool, the row's vehicle is hidden at that step and its box is the
+            coasted one (:func:`coast_boxes`), not an observation.
     """
 
     slot_agent: np.ndarray
@@ -101,6 +103,7 @@ class SceneTruth(NamedTuple):
     new: np.ndarray
     visible: np.ndarray
     object_index: np.ndarray
+    object_coasted: np.ndarray
 
     def reveal_steps(self) -> dict[int, int]:
         """Scene agent index -> the first step it is reported, for every pedestrian that is reported
@@ -229,11 +232,49 @@ def _closest_objects(ego: np.ndarray, boxes: np.ndarray, observed: np.ndarray, n
     )
 
 
-def scene_inputs(scene: Scene, model: SceneModel, exists: np.ndarray | None = None) -> tuple[SceneInputs, SceneTruth]:
+def coast_boxes(
+    boxes: np.ndarray, observed: np.ndarray, velocities: np.ndarray, dt: float, coast_seconds: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """What a tracker knows of each vehicle: its observed box, or, while it is hidden, its last observed
+    box moved on at its last observed velocity for at most ``coast_seconds`` (a coasted track).
+
+    Why: an occluder that is itself hidden (a parked car behind a passing one) still casts its shadow.
+    Without memory the visibility model would see its shadow vanish, take the pedestrians in it for
+    visible and, seeing none of them, conclude they are not there.
+
+    Args:
+        boxes: [V, T, 5] vehicle boxes (only the observed ones are read).
+        observed: [V, T] bool.
+        velocities: [V, T, 2] m/s (only those at observed steps are read; non-finite ones count as 0).
+        dt: seconds per step.
+        coast_seconds: longest a hidden vehicle is kept (0: no memory).
+
+    Returns:
+        boxes [V, T, 5] (observed or coasted; the input where neither) and known [V, T] bool.
+    """
+    if coast_seconds < 0:
+        raise ValueError(f"coast_seconds must be >= 0, got {coast_seconds}")
+    v_count, t_count = observed.shape
+    steps = np.arange(t_count)
+    last = np.maximum.accumulate(np.where(observed, steps, -1), axis=1)  # [V, T] last observed step
+    age = steps[None] - last
+    coasted = (last >= 0) & ~observed & (age * dt <= coast_seconds + 1e-9)
+    at = np.maximum(last, 0)
+    rows = np.arange(v_count)[:, None]
+    held = boxes[rows, at].copy()
+    vel = velocities[rows, at]
+    held[..., :2] += np.where(np.isfinite(vel), vel, 0.0) * (age * dt)[..., None]
+    return np.where(coasted[..., None], held, boxes), observed | coasted
+
+
+def scene_inputs(
+    scene: Scene, model: SceneModel, exists: np.ndarray | None = None, coast_seconds: float = 5.0
+) -> tuple[SceneInputs, SceneTruth]:
     """The model's observations of ``scene``: the ego's track and actions (velocities that reproduce
-    its positions exactly), the N closest observed vehicle boxes per step, and the L observation
-    slots a :class:`~navsds.models.sensor.Sensor` (the model's visibility, exact reports) fills with
-    the visible pedestrians that were not seen at step 0.
+    its positions exactly), the N closest known vehicle boxes per step (observed, or hidden and
+    coasted for at most ``coast_seconds``: :func:`coast_boxes`), and the L observation slots a
+    :class:`~navsds.models.sensor.Sensor` (the model's visibility, exact reports) fills with the
+    visible pedestrians that were not seen at step 0.
 
     ``exists`` [P] bool (the scene's pedestrians, in :meth:`~navsds.datasets.types.AgentTracks.roles` order): the ones
     that exist (default all); a removed pedestrian is never observed.
@@ -252,10 +293,12 @@ def scene_inputs(scene: Scene, model: SceneModel, exists: np.ndarray | None = No
     new = ~np.asarray(first.pedestrian_visible[:, 0])
     seen = observe(full, jnp.asarray(alive & new))
     ego = np.asarray(full.ego)
-    boxes, observed, rows = _closest_objects(
-        ego, np.asarray(full.boxes), np.asarray(seen.object_observed), model.num_objects
-    )
     dt = scene.tracks.dt
+    known_boxes, known = coast_boxes(
+        np.asarray(full.boxes), np.asarray(seen.object_observed),
+        scene.tracks.velocities[full.vehicle_index], dt, coast_seconds,
+    )
+    boxes, observed, rows = _closest_objects(ego, known_boxes, known, model.num_objects)
     ego_init = ego[0] - scene.tracks.velocities[scene.tracks.ego_index, 0] * dt
     actions = np.diff(np.concatenate([ego_init[None], ego]), axis=0) / dt
     who = np.asarray(seen.slot_pedestrian)
@@ -270,5 +313,9 @@ def scene_inputs(scene: Scene, model: SceneModel, exists: np.ndarray | None = No
         jnp.asarray(seen.ped_flag, ego.dtype),
         seen.ped_obs,
     )
-    truth = SceneTruth(slot_agent, full.pedestrian_index, new, np.asarray(seen.pedestrian_visible), object_index)
+    now = np.asarray(seen.object_observed)[np.maximum(rows, 0), np.arange(len(ego))[:, None]]
+    coasted = (rows >= 0) & ~now
+    truth = SceneTruth(
+        slot_agent, full.pedestrian_index, new, np.asarray(seen.pedestrian_visible), object_index, coasted
+    )
     return inputs, truth

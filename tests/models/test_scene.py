@@ -10,7 +10,7 @@ from numpyro import handlers
 
 from navsds.datasets.synthetic import generate_scene
 from navsds.models.association import PDA, ConstantVelocity, PedestrianSlots
-from navsds.models.scene import SceneModel, scene_inputs
+from navsds.models.scene import SceneModel, coast_boxes, scene_inputs
 from navsds.models.visibility import shapely_polygons
 
 
@@ -46,10 +46,47 @@ def test_objects_are_the_closest_observed_boxes_and_the_actions_replay_the_ego(s
     dist = np.where(observed, dist, 1e9)
     assert np.all(np.diff(dist, axis=1) >= 0)  # nearest first, padding last
     rows = truth.object_index
-    t, n = np.nonzero(rows >= 0)
+    t, n = np.nonzero((rows >= 0) & ~truth.object_coasted)
     np.testing.assert_allclose(np.asarray(inputs.boxes)[t, n, :2], scene.tracks.positions[rows[t, n], t])
     replay = np.asarray(inputs.ego_init) + np.cumsum(np.asarray(inputs.ego_actions) * scene.tracks.dt, axis=0)
     np.testing.assert_allclose(replay, scene.tracks.positions[0], atol=1e-9)
+
+
+def test_a_hidden_vehicle_is_coasted_from_its_last_observed_box_for_at_most_coast_seconds():
+    # one vehicle observed at steps 0-1 at 2 m/s along x, then hidden; dt = 0.5 s, 1 s of memory
+    boxes = np.zeros((1, 6, 5))
+    boxes[0, :, 0] = 10.0 + np.arange(6)  # what it really did while hidden: never read
+    boxes[0, :, 3:] = (4.5, 1.9)
+    observed = np.array([[True, True, False, False, False, True]])
+    velocities = np.zeros((1, 6, 2))
+    velocities[0, :2, 0] = 2.0
+    velocities[0, 2:] = np.nan  # non-finite velocities at hidden steps are never read
+    held, known = coast_boxes(boxes, observed, velocities, 0.5, 1.0)
+    np.testing.assert_array_equal(known, [[True, True, True, True, False, True]])
+    # last seen at step 1 at x = 11: 1 m (0.5 s) and 2 m (1 s) further on, then dropped
+    np.testing.assert_allclose(held[0, :4, 0], [10.0, 11.0, 12.0, 13.0])
+    np.testing.assert_allclose(held[0, 2:4, 3:], [[4.5, 1.9], [4.5, 1.9]])
+    _, no_memory = coast_boxes(boxes, observed, velocities, 0.5, 0.0)
+    np.testing.assert_array_equal(no_memory, observed)
+    with pytest.raises(ValueError, match="coast_seconds"):
+        coast_boxes(boxes, observed, velocities, 0.5, -1.0)
+
+
+def test_a_parked_occluder_hidden_behind_a_passing_car_keeps_its_shadow():
+    # synthetic scene 5: the car parked at (16.9, -4.6), which hides pedestrian 4 until step 73, is
+    # itself hidden by the ego lane's car ahead from step 37; the tracker keeps its box
+    scene = generate_scene(5, 0)
+    model = SceneModel(PedestrianSlots(), num_objects=8)
+    with_memory, truth = scene_inputs(scene, model)
+    without, _ = scene_inputs(scene, model, coast_seconds=0.0)
+
+    def parked_row(inputs, t):
+        boxes = np.asarray(inputs.boxes[t])[np.asarray(inputs.box_observed[t])]
+        return np.flatnonzero(np.linalg.norm(boxes[:, :2] - [16.9, -4.6], axis=1) < 0.2)
+
+    assert len(parked_row(without, 36)) == 1 and len(parked_row(without, 37)) == 0
+    assert len(parked_row(with_memory, 37)) == 1
+    assert truth.object_coasted[37].any() and not truth.object_coasted[0].any()
 
 
 def test_the_ego_and_object_sites_give_the_constant_term(scene0):
