@@ -98,7 +98,8 @@ class Dynamics(Protocol):
 
     ``initial`` lifts a position Gaussian (the polygon prior) to the state; ``predict`` propagates
     a Gaussian belief one step; ``transition`` is the step's distribution for sampling episodes.
-    An rSLDS offers ``predict`` by moment-matching its modes' predictions.
+    A fitted rSLDS offers ``predict`` by moment-matching its modes' predictions:
+    :class:`~navsds.models.slds_dynamics.SLDSDynamics`.
     """
 
     state_dim: int

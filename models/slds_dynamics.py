@@ -1,0 +1,378 @@
+"""A fitted rSLDS as the hidden pedestrians' slot dynamics (the :class:`~navsds.models.association.Dynamics`
+protocol), by moment matching its modes' predictions.
+
+The rSLDS (:mod:`navsds.models.slds`, fitted by :class:`~navsds.evaluation.predictors.SLDSPredictor`)
+works on the kinematic state ``s = (x, y, vx, vy)`` (metres, m/s) divided by a per-dimension
+``scale``, in an agent's egocentric frame. A slot's belief is one Gaussian over ``s`` in world
+coordinates; one step of :meth:`SLDSDynamics.predict`:
+
+1. world -> model frame, ``u = W (s - o)`` with ``W = diag(scale)^-1 blockdiag(Rot(-heading), Rot(-heading))``
+   and ``o = (origin, 0, 0)``: the belief becomes ``N(mu, P)`` in scaled model units;
+2. the next mode's probabilities ``pi(u)`` (below), a softmax of a linear function of ``u``, are
+   integrated over ``u ~ N(mu, P)`` by a 2-D Gauss-Hermite rule (:func:`~navsds.models.association.gauss_hermite`)
+   on the directions the logits vary along, conditioning ``u`` on them: nodes ``u_j`` with weights
+   ``omega_j`` and a shared residual covariance ``P_res = P - G G^T`` (``G G^T`` the part of ``P``
+   along those directions, so the nodes' mixture has exactly mean ``mu`` and covariance ``P``);
+3. per node j and mode k the affine Gaussian prediction ``N(A_k u_j + b_k, A_k P_res A_k^T + Q_k)``
+   with weight ``omega_j pi_k(u_j)``; the mixture of all (j, k) is moment-matched to one Gaussian
+   (its exact mean and covariance) and mapped back to metres and m/s in the world frame.
+
+Approximations, stated:
+
+- *The previous mode.* ``z_t`` depends on ``z_{t-1}`` (stationary and recurrent kinds), but a slot's
+  belief carries no mode. ``z_{t-1}`` is taken to follow the *stationary distribution of the mode
+  chain frozen at* ``x_{t-1}``: ``rho(u)`` with ``rho(u) T(u) = rho(u)``, ``T(u)_ij = p(z_t = j | z_{t-1} = i, u)``.
+  Then ``z_t`` follows ``rho(u)`` too, so ``pi(u) = rho(u)``. For ``recurrent_only`` this is exact
+  (the rows of ``T(u)`` are equal, ``pi(u) = softmax(R u + r)``); for ``stationary`` it is the chain's
+  stationary distribution, the same at every state; for ``recurrent`` it depends on ``u``. The cost:
+  the mode is forgotten at every step, so a sticky chain's persistence (a pedestrian that was
+  walking keeps walking) acts only through the state (its velocity), never through a remembered mode.
+- *The softmax's expectation.* The logits vary with ``u`` only along ``R - mean_k R`` (rank <= K - 1);
+  the quadrature covers the two principal directions of the logits' covariance under ``P``, so
+  for K <= 3 modes only the Gauss-Hermite error remains (``points_per_axis`` nodes per axis,
+  smooth integrands: small), while for K > 3 the logits' variation in the remaining directions is
+  evaluated at its conditional mean.
+- *One Gaussian.* The prediction is a mixture; it is moment-matched (the slot filter moment-matches
+  every step anyway, assumed-density filtering).
+
+The frame (translation and rotation). The fit put every agent at the origin, heading along +x, at
+its first step; slots live in world coordinates, and one :class:`SLDSDynamics` serves every slot
+with *one* frame: ``origin`` [2] (the world point that is the model frame's origin, metres) and
+``heading`` (radians, the world direction of the model frame's +x axis). The choice of frame is
+immaterial only for dynamics that are invariant under it: translation invariance needs every
+``A_k[:, :2] = [I; 0]`` (a position offset passes through unchanged) and logits that ignore position
+(``R[:, :2]`` the same in every row); rotation invariance needs ``A_k`` and ``Q_k`` that commute with
+the rotation of position and velocity together and logits that ignore the state altogether. A fitted
+model is neither in general: terms in position are evaluated at ``s - origin`` (a slot far from
+``origin`` sits where the fit may have seen no agent), and the fit's preferred direction of motion
+(+x of the egocentric frames) is imposed along ``heading``, although a hidden pedestrian's heading is
+unknown. Choose the frame for the scene (e.g. ``origin`` at the occluded region, ``heading`` along the
+sidewalk), or fit on translation-free features. The fit's time step must be the scene's
+(:class:`~navsds.models.slds.SLDSParams` carries none, so nothing can check it).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import numpyro.distributions as dist
+
+from navsds.models.association import ConstantVelocity, gauss_hermite
+from navsds.models.slds import SLDSParams, TransitionKind
+
+if TYPE_CHECKING:  # the evaluation layer builds on models, never the other way round at run time
+    from navsds.evaluation.predictors import SLDSFitted
+
+STATE_DIM = 4
+_KINDS = ("stationary", "recurrent", "recurrent_only")
+#: Floor of the quadrature directions' variances, in units of the largest one times the dtype's
+#: epsilon: a direction the belief does not spread along (a point mass, a rank-deficient logit map)
+#: gets its nodes at the mean instead of 0 / 0, and the rounding of a near-zero variance (about eps
+#: times the largest) cannot blow its gain up.
+_FLOOR_EPS = 16.0
+
+
+# --------------------------------------------------------------------------------------------------
+# Pure functions (scaled model units)
+
+
+def stationary_distribution(trans: jax.Array) -> jax.Array:
+    """[..., K] the stationary distribution ``rho`` of row-stochastic ``trans`` [..., K, K]
+    (``rho trans = rho``, ``sum rho = 1``), by one linear solve ``rho (I - trans + 1 1^T) = 1^T``
+    (nonsingular iff the distribution is unique, e.g. whenever every entry is positive)."""
+    k = trans.shape[-1]
+    system = jnp.swapaxes(jnp.eye(k, dtype=trans.dtype) - trans + 1.0, -1, -2)
+    rho = jnp.linalg.solve(system, jnp.ones((*trans.shape[:-1], 1), trans.dtype))[..., 0]
+    rho = jnp.maximum(rho, 0.0)  # rounding can leave -1e-17 on a mode of probability ~0
+    return rho / jnp.sum(rho, axis=-1, keepdims=True)
+
+
+def mode_probabilities(params: SLDSParams, kind: TransitionKind, u: jax.Array) -> jax.Array:
+    """[..., K] ``pi(u)``: the next mode's probabilities at scaled state ``u`` [..., D] with the previous
+    mode drawn from the stationary distribution of the chain frozen at ``u`` (module docstring)."""
+    if kind == "stationary":
+        rho = stationary_distribution(jax.nn.softmax(params.trans_logits, axis=-1))
+        return jnp.broadcast_to(rho, (*u.shape[:-1], rho.shape[-1]))
+    rec = u @ params.R.T + params.r  # [..., K]
+    if kind == "recurrent_only":
+        return jax.nn.softmax(rec, axis=-1)
+    return stationary_distribution(jax.nn.softmax(params.trans_logits + rec[..., None, :], axis=-1))
+
+
+def logit_directions(weights: jax.Array, cov: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The two directions of ``u`` the transition logits vary most along under ``cov``.
+
+    Args:
+        weights: [K, D] the recurrence weights R (softmax is shift invariant: they are centred).
+        cov: [..., D, D] the belief's covariance.
+
+    Returns:
+        directions [..., 2, D] (rows ``v_i^T R_c``, ``v_i`` the top two eigenvectors of the logits'
+        covariance ``R_c cov R_c^T``) and their variances [..., 2] (``directions cov directions^T``
+        is diagonal with them; 0 for a direction the logits do not vary along).
+    """
+    centred = weights - jnp.mean(weights, axis=0, keepdims=True)
+    pad = max(0, 2 - centred.shape[0])  # one mode: no logit varies, any two (null) directions do
+    centred = jnp.concatenate([centred, jnp.zeros((pad, centred.shape[1]), centred.dtype)])
+    logit_cov = centred @ cov @ centred.T
+    variances, vectors = jnp.linalg.eigh(0.5 * (logit_cov + jnp.swapaxes(logit_cov, -1, -2)))
+    top = vectors[..., -2:]  # eigh sorts ascending
+    return jnp.swapaxes(top, -1, -2) @ centred, jnp.maximum(variances[..., -2:], 0.0)
+
+
+def quadrature_nodes(
+    mean: jax.Array, cov: jax.Array, directions: jax.Array, variances: jax.Array, points_per_axis: int
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """``N(mean [..., D], cov [..., D, D])`` as a Gaussian sum split along ``directions`` [..., 2, D]
+    (variances [..., 2] under ``cov``): node j is ``mean + gain xi_j`` with ``gain = cov directions^T
+    diag(variances)^-1/2`` and ``xi_j`` the 2-D Gauss-Hermite nodes; every node keeps the residual
+    covariance ``cov - gain gain^T``, so the sum has exactly ``mean`` and ``cov`` (n >= 2 nodes per axis).
+
+    Returns:
+        nodes [..., J, D], log weights [J] (normalised), residual covariance [..., D, D], J = n^2.
+    """
+    xi, log_w = gauss_hermite(points_per_axis)
+    xi = jnp.asarray(xi, mean.dtype)
+    info = jnp.finfo(mean.dtype)
+    floor = _FLOOR_EPS * info.eps * jnp.max(variances, axis=-1, keepdims=True) + info.tiny
+    gain = (cov @ jnp.swapaxes(directions, -1, -2)) * jax.lax.rsqrt(variances + floor)[..., None, :]  # [..., D, 2]
+    nodes = mean[..., None, :] + jnp.einsum("...di,ji->...jd", gain, xi)
+    resid = cov - gain @ jnp.swapaxes(gain, -1, -2)
+    return nodes, jnp.asarray(log_w, mean.dtype), 0.5 * (resid + jnp.swapaxes(resid, -1, -2))
+
+
+def predict_scaled(
+    params: SLDSParams, kind: TransitionKind, mean: jax.Array, cov: jax.Array, points_per_axis: int
+) -> tuple[jax.Array, jax.Array]:
+    """One step of the rSLDS from ``N(mean [..., D], cov [..., D, D])`` in scaled model units,
+    moment-matched to one Gaussian (module docstring, steps 2-3): (mean [..., D], cov [..., D, D])."""
+    directions, variances = logit_directions(params.R, cov)
+    nodes, log_w, resid = quadrature_nodes(mean, cov, directions, variances, points_per_axis)
+    weights = jnp.exp(log_w)[:, None] * mode_probabilities(params, kind, nodes)  # [..., J, K]
+    means = jnp.einsum("kde,...je->...jkd", params.A, nodes) + params.b  # [..., J, K, D]
+    covs = params.A @ resid[..., None, :, :] @ jnp.swapaxes(params.A, -1, -2) + params.Q  # [..., K, D, D]
+    out_mean = jnp.einsum("...jk,...jkd->...d", weights, means)
+    centred = means - out_mean[..., None, None, :]
+    out_cov = jnp.einsum("...k,...kde->...de", jnp.sum(weights, axis=-2), covs) + jnp.einsum(
+        "...jk,...jkd,...jke->...de", weights, centred, centred
+    )
+    return out_mean, 0.5 * (out_cov + jnp.swapaxes(out_cov, -1, -2))
+
+
+def fold_emission_offset(params: SLDSParams) -> SLDSParams:
+    """Parameters of a latent-state fit with identity emissions ``y = x + d + noise``, rewritten on
+    ``y - noise = x + d`` (the scaled kinematic state): ``b_k + (I - A_k) d`` and ``r - R d``.
+    The emission noise (measurement noise of the fit's tracks) is left out: a slot's state is the
+    pedestrian's own."""
+    d = params.d
+    b = params.b + d - np.einsum("kij,j->ki", params.A, d)
+    return params._replace(b=b, r=params.r - params.R @ d)
+
+
+def _block_rotation(heading: float) -> np.ndarray:
+    """[4, 4] rotation by ``heading`` of position and velocity alike."""
+    c, s = np.cos(heading), np.sin(heading)
+    rot = np.array([[c, -s], [s, c]])
+    return np.kron(np.eye(2), rot)
+
+
+# --------------------------------------------------------------------------------------------------
+# The Dynamics
+
+
+@dataclass(frozen=True, eq=False)
+class SLDSDynamics:
+    """A fitted rSLDS over ``(x, y, vx, vy)`` as slot dynamics (module docstring: frame and approximations).
+
+    Attributes:
+        params: the rSLDS's point parameters in scaled model units (D = 4; K modes). Read: A, b, Q
+            [K, 4, 4] / [K, 4] / [K, 4, 4], trans_logits [K, K], R [K, 4], r [K]; the initial-state
+            and emission fields are carried but unused. Held as read-only float64 numpy arrays.
+        scale: [4] the per-dimension scale the fit divided the state by (metres, metres, m/s, m/s).
+        kind: the transitions' kind ("stationary", "recurrent", "recurrent_only").
+        velocity_std: m/s, prior spread of an unseen pedestrian's velocity in :meth:`initial` (mean 0).
+        origin: [2] metres, the world point that is the model frame's origin.
+        heading: radians, the world direction of the model frame's +x axis.
+        points_per_axis: Gauss-Hermite nodes per axis of the quadrature over the logits' directions
+            (n^2 nodes; n >= 2, so that the nodes keep the belief's covariance).
+
+    Compared and hashed by value (the arrays' bytes), so that a model holding it can key a compile cache.
+    """
+
+    params: SLDSParams
+    scale: Sequence[float]
+    kind: TransitionKind = "recurrent"
+    velocity_std: float = 1.0
+    origin: Sequence[float] = (0.0, 0.0)
+    heading: float = 0.0
+    points_per_axis: int = 5
+    state_dim: int = field(default=STATE_DIM, init=False)
+
+    def __post_init__(self) -> None:
+        if self.kind not in _KINDS:
+            raise ValueError(f"SLDSDynamics.kind must be one of {_KINDS}, got {self.kind!r}")
+        object.__setattr__(self, "params", _checked_params(self.params, self.kind))
+        scale = np.asarray(self.scale, dtype=np.float64)
+        if scale.shape != (STATE_DIM,):
+            raise ValueError(f"SLDSDynamics.scale must have shape ({STATE_DIM},), got {scale.shape}")
+        if not (np.all(np.isfinite(scale)) and np.all(scale > 0)):
+            raise ValueError(f"SLDSDynamics.scale must be positive and finite, got {scale}")
+        origin = np.asarray(self.origin, dtype=np.float64)
+        if origin.shape != (2,) or not np.all(np.isfinite(origin)):
+            raise ValueError(f"SLDSDynamics.origin must be 2 finite numbers (metres), got {self.origin}")
+        if not np.isfinite(self.heading):
+            raise ValueError(f"SLDSDynamics.heading must be finite, got {self.heading}")
+        if not self.velocity_std > 0:
+            raise ValueError(f"SLDSDynamics.velocity_std must be positive, got {self.velocity_std}")
+        if int(self.points_per_axis) != self.points_per_axis or self.points_per_axis < 2:
+            raise ValueError(f"SLDSDynamics.points_per_axis must be an integer >= 2, got {self.points_per_axis}")
+        object.__setattr__(self, "scale", tuple(float(v) for v in scale))
+        object.__setattr__(self, "origin", tuple(float(v) for v in origin))
+        object.__setattr__(self, "heading", float(self.heading))
+        object.__setattr__(self, "velocity_std", float(self.velocity_std))
+        object.__setattr__(self, "points_per_axis", int(self.points_per_axis))
+
+    @classmethod
+    def from_fitted(
+        cls,
+        fitted: SLDSFitted,
+        *,
+        velocity_std: float = 1.0,
+        origin: Sequence[float] = (0.0, 0.0),
+        heading: float = 0.0,
+        points_per_axis: int = 5,
+    ) -> SLDSDynamics:
+        """From the result of :class:`~navsds.evaluation.predictors.SLDSPredictor`'s ``fit``: its parameters,
+        transition kind and state scale. A latent-state fit (identity emissions) is rewritten on the
+        kinematic state (:func:`fold_emission_offset`); general emissions have no kinematic state.
+
+        Raises:
+            ValueError: the fit's state is not 4-D, or its emissions are not the identity.
+        """
+        model = fitted.guide.model
+        if model.latent_dim != STATE_DIM:
+            raise ValueError(f"fitted: the rSLDS state has {model.latent_dim} dims, the kinematic state {STATE_DIM}")
+        params = SLDSParams(*(np.asarray(v, dtype=np.float64) for v in fitted.params))
+        if model.emissions is not None:
+            if model.emissions.kind != "identity":
+                raise ValueError("fitted: general emissions; its latent state is not the kinematic state")
+            params = fold_emission_offset(params)
+        return cls(
+            params,
+            fitted.scale,
+            model.transitions.kind,
+            velocity_std=velocity_std,
+            origin=origin,
+            heading=heading,
+            points_per_axis=points_per_axis,
+        )
+
+    # --- the frame ---------------------------------------------------------------------------------
+
+    def _frame(self, dtype) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """(W [4, 4], W^-1 [4, 4], shift [4]): ``u = W (s - shift)``, ``s = shift + W^-1 u``."""
+        rot = _block_rotation(self.heading)
+        scale = np.asarray(self.scale)
+        to_model = rot.T / scale[:, None]  # diag(scale)^-1 Rot^T
+        to_world = rot * scale[None, :]  # Rot diag(scale)
+        shift = np.concatenate([np.asarray(self.origin), np.zeros(2)])
+        return tuple(jnp.asarray(a, dtype) for a in (to_model, to_world, shift))
+
+    def _params(self, dtype) -> SLDSParams:
+        return SLDSParams(*(jnp.asarray(v, dtype) for v in self.params))
+
+    # --- the Dynamics protocol -------------------------------------------------------------------
+
+    def initial(self, mean: jax.Array, cov: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """``mean`` [..., 2], ``cov`` [..., 2, 2] -> [..., 4], [..., 4, 4]: velocity 0 +- velocity_std,
+        independent of the position (the lift of :meth:`~navsds.models.association.ConstantVelocity.initial`)."""
+        return ConstantVelocity(velocity_std=self.velocity_std).initial(mean, cov)
+
+    def predict(self, mean: jax.Array, cov: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The moment-matched one-step prediction (module docstring) of ``N(mean [..., 4], cov [..., 4, 4])``
+        (world frame; metres, m/s): (mean [..., 4], cov [..., 4, 4]). Batched over the leading dims."""
+        _check_state(mean, cov)
+        dtype = jnp.result_type(mean, cov, float)
+        to_model, to_world, shift = self._frame(dtype)
+        u = (mean - shift) @ to_model.T
+        p = to_model @ cov @ to_model.T
+        u_next, p_next = predict_scaled(self._params(dtype), self.kind, u, p, self.points_per_axis)
+        cov_next = to_world @ p_next @ to_world.T
+        return shift + u_next @ to_world.T, 0.5 * (cov_next + jnp.swapaxes(cov_next, -1, -2))
+
+    def transition(self, state: jax.Array) -> dist.Distribution:
+        """The step's distribution from ``state`` [..., 4] (world frame): a mixture over the K modes
+        (batch shape [...], event [4]) with the weights :meth:`predict` uses at a point mass."""
+        _check_state(state)
+        dtype = jnp.result_type(state, float)
+        to_model, to_world, shift = self._frame(dtype)
+        par = self._params(dtype)
+        u = (state - shift) @ to_model.T
+        probs = mode_probabilities(par, self.kind, u)  # [..., K]
+        loc = shift + (jnp.einsum("kde,...e->...kd", par.A, u) + par.b) @ to_world.T  # [..., K, 4]
+        cov = to_world @ par.Q @ to_world.T  # [K, 4, 4]
+        comps = dist.MultivariateNormal(loc, covariance_matrix=0.5 * (cov + jnp.swapaxes(cov, -1, -2)))
+        return dist.MixtureSameFamily(dist.Categorical(probs=probs), comps)
+
+    # --- value semantics (arrays are not hashable) -----------------------------------------------
+
+    def _key(self) -> tuple:
+        arrays = tuple((a.shape, a.tobytes()) for a in self.params)
+        return (arrays, self.scale, self.kind, self.velocity_std, self.origin, self.heading, self.points_per_axis)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, SLDSDynamics) and self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
+
+
+def _check_state(mean: jax.Array, cov: jax.Array | None = None) -> None:
+    """Shapes only (static under jit): ``mean`` [..., 4], ``cov`` [..., 4, 4]."""
+    if mean.shape[-1:] != (STATE_DIM,):
+        raise ValueError(f"SLDSDynamics: the state must be [..., {STATE_DIM}], got shape {mean.shape}")
+    if cov is not None and cov.shape[-2:] != (STATE_DIM, STATE_DIM):
+        raise ValueError(f"SLDSDynamics: the covariance must be [..., 4, 4], got shape {cov.shape}")
+
+
+def _checked_params(params: SLDSParams, kind: TransitionKind) -> SLDSParams:
+    """``params`` as read-only float64 numpy arrays, with clear errors naming the field for wrong
+    shapes, non-finite values, a covariance Q_k that is not positive definite, and a stationary
+    chain without a unique stationary distribution."""
+    if not isinstance(params, SLDSParams):
+        raise ValueError(f"SLDSDynamics.params must be SLDSParams, got {type(params).__name__}")
+    arrays = {}
+    for name, value in zip(params._fields, params, strict=True):
+        arr = np.array(value, dtype=np.float64)
+        arr.flags.writeable = False
+        arrays[name] = arr
+    k = arrays["A"].shape[0] if arrays["A"].ndim == 3 else -1
+    d = STATE_DIM
+    shapes = {"A": (k, d, d), "b": (k, d), "Q": (k, d, d), "trans_logits": (k, k), "R": (k, d), "r": (k,)}
+    for name, shape in shapes.items():
+        if arrays[name].shape != shape or k < 1:
+            raise ValueError(
+                f"SLDSDynamics.params.{name} must have shape {shape} (K modes, D = {d}: the kinematic state "
+                f"x, y, vx, vy), got {arrays[name].shape}"
+            )
+    for name in shapes:
+        arr = arrays[name]
+        # a stationary chain's log P may hold -inf (a transition of probability 0); nothing else may
+        allowed = np.isfinite(arr) | ((arr == -np.inf) & (name == "trans_logits" and kind == "stationary"))
+        if not np.all(allowed):
+            raise ValueError(f"SLDSDynamics.params.{name} has a non-finite value")
+    for j, q in enumerate(arrays["Q"]):
+        if not np.allclose(q, q.T, rtol=1e-9, atol=1e-12) or np.any(np.linalg.eigvalsh(q) <= 0):
+            raise ValueError(f"SLDSDynamics.params.Q[{j}] is not a symmetric positive-definite covariance")
+    if kind == "stationary":
+        trans = np.exp(arrays["trans_logits"] - np.max(arrays["trans_logits"], axis=1, keepdims=True))
+        trans /= trans.sum(axis=1, keepdims=True)
+        # the system of stationary_distribution is singular iff the stationary distribution is not unique
+        if not np.linalg.cond((np.eye(k) - trans + 1.0).T) < 1e12:
+            raise ValueError("SLDSDynamics.params.trans_logits: the mode chain has no unique stationary distribution")
+    return SLDSParams(**arrays)
