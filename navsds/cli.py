@@ -155,7 +155,10 @@ def _occlusion_run(args: argparse.Namespace) -> int:
         scenes = synthetic_scenes(args.scenes, args.seed)
     run_occlusion(scenes, args.out, model=default_model(args.num_objects))
     print((Path(args.out) / "occlusion.md").read_text())
-    print(f"wrote {os.path.join(args.out, 'occlusion.csv')}, {os.path.join(args.out, 'occlusion.md')}")
+    # the figures exist only where some scene had a revealed hidden pedestrian
+    names = ["occlusion.csv", "occlusion.md", "slot_beliefs.png", "slot_beliefs.gif"]
+    written = [os.path.join(args.out, n) for n in names if (Path(args.out) / n).exists()]
+    print("wrote " + ", ".join(written))
     return 0
 
 
@@ -249,8 +252,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="the occlusion benchmark: PDA slots against occlusion-unaware and fixed-prior baselines",
         description="Hide every pedestrian the occlusion polygons say the ego cannot see, filter each scene with the "
         "PDA slot model, and score existence (Brier, log loss), position at reveal, GOSPA, false-alarm mass and "
-        "commit earliness against the truth. Without --data: synthetic scenes. Writes occlusion.md, occlusion.csv "
-        "and slot_beliefs.png.",
+        "commit earliness against the truth. Without --data: synthetic scenes. Writes occlusion.md, occlusion.csv, "
+        "and for the first scene where the filter catches a revealed hidden pedestrian (else the first with one) "
+        "slot_beliefs.png (t = 0, 6, 24) and "
+        "slot_beliefs.gif (every step).",
     )
     occ_run.add_argument("--data", nargs="+", metavar="PATH", help="scenes with an ego (WOMD, ScenarioNet, ...)")
     occ_run.add_argument("--format", choices=FORMATS, default="auto", help="source format (default: detect)")

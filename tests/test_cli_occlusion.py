@@ -46,7 +46,10 @@ def test_occlusion_run_writes_the_benchmark_tables(tmp_path, capsys):
     from navsds.cli import main
 
     assert main(["occlusion", "run", "--scenes", "1", "--out", str(tmp_path)]) == 0
-    assert "occlusion.csv" in capsys.readouterr().out
+    wrote = capsys.readouterr().out.splitlines()[-1]
+    # synthetic scene 0 has a revealed hidden pedestrian: both figures of it
+    for name in ("occlusion.csv", "occlusion.md", "slot_beliefs.png", "slot_beliefs.gif"):
+        assert str(tmp_path / name) in wrote
     header = (tmp_path / "occlusion.csv").read_text().splitlines()[0]
     assert header == "scene,method,metric,value"
     assert (tmp_path / "occlusion.md").exists()

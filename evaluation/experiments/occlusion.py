@@ -74,18 +74,28 @@ import functools
 import math
 import os
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import jax
 import matplotlib.pyplot as plt
 import numpy as np
-from matplotlib.patches import Polygon as PatchPolygon
+from matplotlib.animation import PillowWriter
+from matplotlib.artist import Artist
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection, PolyCollection
+from matplotlib.colors import to_rgb, to_rgba
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch
+from PIL import Image
 from scipy.optimize import linear_sum_assignment
 from tqdm import tqdm
 
 from navsds.datasets.types import Scene
-from navsds.evaluation.experiments.outputs import write_csv, write_text
+from navsds.evaluation.experiments.outputs import replacing, write_csv, write_text
 from navsds.evaluation.occlusion import scene_boxes
 from navsds.models.association import PedestrianSlots
 from navsds.models.scene import SceneModel, scene_inputs
@@ -308,7 +318,9 @@ def score_scene(
         g = [gospa(b.mean[t][valid & (b.p[t] > 0.5)], pos[target & ped_valid[:, t], t]) for t in range(t_count)]
         s["gospa"] = (float(np.sum(g)), t_count)
         scores[method] = s
-    extras = {"inputs": inputs, "truth": truth, "output": out, "occupied": occupied, "reveal": reveal}
+    extras = {
+        "inputs": inputs, "truth": truth, "output": out, "occupied": occupied, "reveal": reveal, "caught": slot_gets
+    }
     return scores, extras
 
 
@@ -380,9 +392,12 @@ def run_occlusion(
     methods: Sequence[str] = METHODS,
     figure: bool = True,
     progress: bool = True,
+    animation: bool = True,
 ) -> list[dict]:
     """Score every scene (module docstring) and write ``occlusion.csv`` / ``occlusion.md`` (and,
-    with ``figure``, ``slot_beliefs.png`` of the first scene with a revealed target) to ``out_dir``.
+    with ``figure``, ``slot_beliefs.png`` of the first scene where the slot filter catches a revealed
+    target, or failing that the first with a revealed target, and with ``animation`` too,
+    ``slot_beliefs.gif``: every step of that scene) to ``out_dir``.
 
     Returns:
         the CSV rows, dicts with keys ``scene, method, metric, value`` (``scene == "all"``: pooled;
@@ -397,7 +412,7 @@ def run_occlusion(
     counts = {"scenes_scored": 0, "skipped_no_ego": 0, "skipped_no_pedestrians": 0}
     per_scene: dict[str, dict] = {}
     rows: list[dict] = []
-    plotted = False
+    plotted = 0  # the figure's scene so far: 0 none, 1 a revealed target, 2 a revealed target caught
     for scene in tqdm(scenes, desc="occlusion", unit="scene", disable=not progress):
         if scene.tracks.ego_index is None:
             counts["skipped_no_ego"] += 1
@@ -411,9 +426,13 @@ def run_occlusion(
                 key = f"{scene.id}#{n}"
             per_scene[key] = scores
             counts["scenes_scored"] += 1
-            if figure and not plotted and extras["reveal"]:
+            # the paper's figure shows a hidden pedestrian the filter believed in before it appeared
+            rank = (2 if extras["caught"] else 1) if extras["reveal"] else 0
+            if figure and rank > plotted:
                 plot_slot_beliefs(scene, extras["output"], out / "slot_beliefs.png")
-                plotted = True
+                if animation:
+                    animate_slot_beliefs(scene, extras["output"], out / "slot_beliefs.gif")
+                plotted = rank
         rows = _rows(per_scene, counts)
         _write(rows, out, counts)
     return rows
@@ -430,6 +449,166 @@ def _ellipse(mean: np.ndarray, cov: np.ndarray, radius: float = 2.0, points: int
     return mean + radius * np.stack([np.cos(angle), np.sin(angle)], -1) @ chol.T
 
 
+@dataclass(frozen=True, eq=False)
+class _BeliefView:
+    """What every step of the belief figure draws from: the scene's boxes and the filter's beliefs.
+
+    Attributes:
+        scene: the scene (it has an ego).
+        boxes: [A, T, 5] every agent's box (x, y m; heading rad; length, width m); has_box [A, T].
+        p_exists: [T, M] ``P(I_m)``; means [T, M, 2] m; covs [T, M, 2, 2] m^2; slot_valid [T, M].
+        reach: metres the shadows extend beyond the occluders.
+    """
+
+    scene: Scene
+    boxes: np.ndarray
+    has_box: np.ndarray
+    p_exists: np.ndarray
+    means: np.ndarray
+    covs: np.ndarray
+    slot_valid: np.ndarray
+    reach: float
+
+    @classmethod
+    def of(cls, scene: Scene, output: Any, reach: float) -> _BeliefView:
+        """The view of ``scene`` and a SlotFilterOutput-like ``output`` (p_exists, mean, cov, slot_valid)."""
+        if scene.tracks.ego_index is None:
+            raise ValueError(f"scene {scene.id!r} has no ego track")
+        beliefs = (np.asarray(getattr(output, k)) for k in ("p_exists", "mean", "cov", "slot_valid"))
+        return cls(scene, *scene_boxes(scene), *beliefs, reach)
+
+    @functools.cached_property
+    def first(self) -> list[Any]:
+        """The shapely occlusion polygons at t = 0 (those the slots' priors were fitted to)."""
+        polygons = shapely_polygons(self.ego(0), self.boxes[self.vehicles(0), 0], reach=self.reach)
+        return [p for p in polygons if p is not None]
+
+    @property
+    def num_steps(self) -> int:
+        return self.p_exists.shape[0]
+
+    def ego(self, t: int) -> np.ndarray:
+        """[2] the ego's position at step ``t`` (m)."""
+        tracks = self.scene.tracks
+        return tracks.positions[tracks.ego_index, t]
+
+    def vehicles(self, t: int) -> np.ndarray:
+        """Indices of the occluders at step ``t``: the vehicles with a box, the ego excepted."""
+        tracks = self.scene.tracks
+        not_ego = np.arange(tracks.num_agents) != tracks.ego_index
+        return np.flatnonzero((tracks.categories == "vehicle") & self.has_box[:, t] & not_ego)
+
+    def pedestrians(self, t: int) -> tuple[np.ndarray, np.ndarray]:
+        """(positions [P, 2] m, hidden [P] bool) of the pedestrians valid at step ``t``."""
+        tracks = self.scene.tracks
+        ped = np.flatnonzero((tracks.categories == "pedestrian") & tracks.valid[:, t])
+        pos = tracks.positions[ped, t]
+        if not len(ped):
+            return pos, np.zeros(0, bool)
+        veh = self.vehicles(t)
+        return pos, shapely_hidden(self.ego(t), self.boxes[veh, t], pos, reach=self.reach)
+
+    def window(self, steps: Sequence[int], margin: float) -> tuple[np.ndarray, np.ndarray]:
+        """(lo [2], hi [2]) m: one window for every drawn step, so they compare at a glance: the ego's
+        positions at ``steps`` and the pedestrians hidden at t = 0 (the t = 0 slots where none is), plus
+        ``margin``."""
+        pos, hidden = self.pedestrians(0)
+        focus = pos[hidden] if hidden.any() else self.means[0][self.slot_valid[0]]
+        anchor = np.concatenate([self.ego(np.asarray(steps)).reshape(-1, 2), focus])
+        return anchor.min(0) - margin, anchor.max(0) + margin
+
+    def p_text(self, t: int, top: int = 6) -> str:
+        """The valid slots' ``P(I_m)`` at step ``t``, the ``top`` largest first, and their sum (the
+        expected number of hidden pedestrians)."""
+        valid = np.flatnonzero(self.slot_valid[t])
+        p = self.p_exists[t, valid]
+        order = np.argsort(-p, kind="stable")[:top]
+        shown = "  ".join(f"m{valid[i]} {p[i]:.2f}" for i in order)
+        rest = f"  (+{len(valid) - len(order)} lower)" if len(valid) > len(order) else ""
+        return f"P(I_m), {len(valid)} valid slots: {shown}{rest}   sum {p.sum():.2f}"
+
+
+#: The belief figure's colours, one per layer (the legend and the GIF palette read them too).
+COLORS = {
+    "map": "0.85",
+    "shadow": "0.3",
+    "first": "0.35",
+    "vehicle": "tab:blue",
+    "vehicle_edge": "navy",
+    "observed": "tab:green",
+    "hidden": "tab:red",
+    "slot": "tab:orange",
+    "ego": "black",
+}
+
+
+def _legend_handles(reach: float) -> list[Artist]:
+    """Proxy artists for the figure legend (drawn once, outside the axes, so it covers no data)."""
+    slot_face = to_rgba(COLORS["slot"], 0.35)
+    return [
+        Line2D([], [], ls="none", marker="*", ms=12, color=COLORS["ego"], label="ego"),
+        Patch(fc=COLORS["vehicle"], ec=COLORS["vehicle_edge"], alpha=0.8, label="vehicle"),
+        Line2D([], [], ls="none", marker="o", color=COLORS["observed"], label="pedestrian, observed"),
+        Line2D([], [], ls="none", marker="x", mew=2, color=COLORS["hidden"], label="pedestrian, hidden"),
+        Patch(fc=COLORS["shadow"], alpha=0.18, label=f"occluded now ({reach:g} m reach)"),
+        Line2D([], [], color=COLORS["first"], ls="--", lw=0.8, label="occluded at t = 0"),
+        Patch(fc=slot_face, ec=COLORS["slot"], label="slot belief (2σ, opacity = P(I))"),
+    ]
+
+
+def _draw_beliefs_step(ax: Axes, view: _BeliefView, t: int) -> list[Artist]:
+    """Draw step ``t`` of the belief figure into ``ax`` (no limits, title or legend: the caller's):
+    map lines, the occlusion polygons now (filled) and at t = 0 (dashed), vehicle boxes, observed
+    (green) and hidden (red x) pedestrians, each valid slot's 2-sigma ellipse with opacity
+    ``P(I_m)``, and the ego. One collection per layer, so a frame is cheap to draw.
+
+    Returns:
+        the artists added (an animation removes them before drawing the next step).
+    """
+    veh, ego = view.vehicles(t), view.ego(t)
+    polygons = shapely_polygons(ego, view.boxes[veh, t], reach=view.reach)
+    now = [np.asarray(p.exterior.coords) for p in polygons if p is not None]
+    first = [np.asarray(p.exterior.coords) for p in view.first]
+    slots = np.flatnonzero(view.slot_valid[t])
+    alpha = np.clip(view.p_exists[t, slots], 0.02, 1.0)  # faint, not invisible, near P = 0
+    edge = np.tile(to_rgba(COLORS["slot"]), (len(slots), 1))
+    edge[:, 3] = alpha
+    face = edge.copy()
+    face[:, 3] = 0.35 * alpha
+    ellipses = [_ellipse(view.means[t, m], view.covs[t, m]) for m in slots]
+    layers = [
+        LineCollection([f.points[:, :2] for f in view.scene.map_features], colors=COLORS["map"], lw=0.8, zorder=0),
+        PolyCollection(now, facecolors=COLORS["shadow"], alpha=0.18, edgecolors="none", zorder=1),
+        LineCollection(first, colors=COLORS["first"], linestyles="--", lw=0.8, zorder=1),
+        PolyCollection(
+            box_corners_numpy(view.boxes[veh, t]),
+            facecolors=COLORS["vehicle"],
+            edgecolors=COLORS["vehicle_edge"],
+            alpha=0.8,
+            zorder=2,
+        ),
+        PolyCollection(ellipses, facecolors=face, edgecolors=edge, lw=1.2, zorder=3),
+    ]
+    artists: list[Artist] = [ax.add_collection(c, autolim=False) for c in layers]
+    pos, hidden = view.pedestrians(t)
+    artists += [
+        ax.scatter(pos[~hidden, 0], pos[~hidden, 1], c=COLORS["observed"], s=30, zorder=4),
+        ax.scatter(pos[hidden, 0], pos[hidden, 1], c=COLORS["hidden"], marker="x", s=45, zorder=4),
+        ax.scatter([ego[0]], [ego[1]], c=COLORS["ego"], marker="*", s=200, zorder=5),
+    ]
+    return artists
+
+
+def _frame_axes(ax: Axes, view: _BeliefView, t: int, window: tuple[np.ndarray, np.ndarray]) -> None:
+    """The fixed window (m, equal aspect) and the title with the step and its time."""
+    lo, hi = window
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"t = {t} ({t * view.scene.tracks.dt:.1f} s)")
+
+
 def plot_slot_beliefs(
     scene: Scene,
     output: Any,
@@ -441,77 +620,183 @@ def plot_slot_beliefs(
     """The paper's belief figure: one panel per step of ``steps`` (clipped to the scene) with the
     occlusion polygons now (filled) and at t = 0 (dashed), the ego, vehicle boxes, observed (green)
     and hidden (red x) pedestrians and each valid slot's 2-sigma ellipse, opacity = ``P(I_m)``; one
-    window (metres) for all panels: the ego's positions and the pedestrians hidden at t = 0 plus ``margin``.
+    window (metres) for all panels: the ego's positions and the pedestrians hidden at t = 0 plus
+    ``margin``. The legend sits below the panels. :func:`animate_slot_beliefs` draws every step the
+    same way.
 
     Args:
         output: a :class:`~navsds.inference.slot_filter.SlotFilterOutput` of ``scene`` (p_exists
             [T, M], mean [T, M, 2] m, cov [T, M, 2, 2] m^2, slot_valid [T, M]).
 
     Returns:
-        ``path`` (PNG).
+        ``path`` (PNG), replaced whole.
     """
-    tracks = scene.tracks
-    if tracks.ego_index is None:
-        raise ValueError(f"scene {scene.id!r} has no ego track")
-    p_exists, means, covs = (np.asarray(output.p_exists), np.asarray(output.mean), np.asarray(output.cov))
-    slot_valid = np.asarray(output.slot_valid)
-    t_count = p_exists.shape[0]
-    steps = [min(max(int(s), 0), t_count - 1) for s in steps]
-    boxes, has_box = scene_boxes(scene)
-    cats = tracks.categories
-    not_ego = np.arange(tracks.num_agents) != tracks.ego_index
-    fig, axes = plt.subplots(len(steps), 1, figsize=(12, 3.2 * len(steps)), squeeze=False)
-
-    def vehicles(t: int) -> np.ndarray:
-        return np.flatnonzero((cats == "vehicle") & has_box[:, t] & not_ego)
-
-    ego0 = tracks.positions[tracks.ego_index, 0]
-    first = [p for p in shapely_polygons(ego0, boxes[vehicles(0), 0], reach=reach) if p is not None]
-    # one window for every panel (the ego's positions and the pedestrians hidden at t = 0, plus a
-    # margin; the t = 0 slots where none is hidden), so the panels compare at a glance
-    ped0 = np.flatnonzero((cats == "pedestrian") & tracks.valid[:, 0])
-    hidden0 = shapely_hidden(ego0, boxes[vehicles(0), 0], tracks.positions[ped0, 0], reach=reach)
-    focus = tracks.positions[ped0[hidden0], 0] if hidden0.any() else means[0][slot_valid[0]]
-    anchor = np.concatenate([tracks.positions[tracks.ego_index, steps], focus])
-    lo, hi = anchor.min(0) - margin, anchor.max(0) + margin
-    for ax, t in zip(axes[:, 0], steps, strict=True):
-        ego = tracks.positions[tracks.ego_index, t]
-        for feature in scene.map_features:
-            ax.plot(feature.points[:, 0], feature.points[:, 1], color="0.85", lw=0.8, zorder=0)
-        veh = vehicles(t)
-        for polygon in shapely_polygons(ego, boxes[veh, t], reach=reach):
-            if polygon is not None:
-                ax.add_patch(PatchPolygon(np.asarray(polygon.exterior.coords), fc="0.3", alpha=0.18, ec="none"))
-        for polygon in first:
-            xy = np.asarray(polygon.exterior.coords)
-            ax.plot(xy[:, 0], xy[:, 1], color="0.35", ls="--", lw=0.8, zorder=1)
-        for corners in box_corners_numpy(boxes[veh, t]):
-            ax.add_patch(PatchPolygon(corners, fc="tab:blue", ec="navy", alpha=0.8, zorder=2))
-        ped = np.flatnonzero((cats == "pedestrian") & tracks.valid[:, t])
-        pos = tracks.positions[ped, t]
-        hidden = shapely_hidden(ego, boxes[veh, t], pos, reach=reach) if len(ped) else np.zeros(0, bool)
-        ax.scatter(pos[~hidden, 0], pos[~hidden, 1], c="tab:green", s=30, label="pedestrian, observed", zorder=4)
-        ax.scatter(pos[hidden, 0], pos[hidden, 1], c="tab:red", marker="x", s=45, label="pedestrian, hidden", zorder=4)
-        for m in np.flatnonzero(slot_valid[t]):
-            e = _ellipse(means[t, m], covs[t, m])
-            alpha = float(np.clip(p_exists[t, m], 0.02, 1.0))  # faint, not invisible, near P = 0
-            ax.fill(e[:, 0], e[:, 1], color="tab:orange", alpha=0.35 * alpha, zorder=3)
-            ax.plot(e[:, 0], e[:, 1], color="tab:orange", alpha=alpha, lw=1.2, zorder=3)
-        ax.scatter([ego[0]], [ego[1]], c="black", marker="*", s=200, label="ego", zorder=5)
-        ax.plot([], [], color="tab:orange", label="slot belief (2σ, opacity = P(I))")
-        ax.plot([], [], color="0.35", ls="--", label="occluded at t = 0")
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
-        ax.set_aspect("equal")
-        ax.set_ylabel("y (m)")
-        ax.set_title(f"t = {t} ({t * tracks.dt:.1f} s)")
-    axes[-1, 0].set_xlabel("x (m)")
-    axes[0, 0].legend(loc="lower left", fontsize=7)
+    view = _BeliefView.of(scene, output, reach)
+    steps = [min(max(int(s), 0), view.num_steps - 1) for s in steps]
+    window = view.window(steps, margin)
+    w, h = window[1] - window[0]
+    # panels as wide as the window's aspect asks at a fixed height (the window grows where a bound
+    # cuts that): a wide window stacks them 3.2 in high, a tall one puts them side by side 4.5 in high
+    if w >= 1.5 * h:
+        shape, ax_h = (len(steps), 1), 3.2
+        ax_w = float(np.clip(ax_h * w / h, 1.5 * ax_h, 12.0))
+    else:
+        shape, ax_h = (1, len(steps)), 4.5
+        ax_w = float(np.clip(ax_h * w / h, 3.0, 1.5 * ax_h))
+    window = _grown(window, ax_w / ax_h)
+    fig, axes = plt.subplots(*shape, figsize=(shape[1] * ax_w + 0.8, shape[0] * ax_h + 0.8), squeeze=False)
+    for ax, t in zip(axes.flat, steps, strict=True):
+        _draw_beliefs_step(ax, view, t)
+        _frame_axes(ax, view, t, window)
+    for ax in axes[-1]:
+        ax.set_xlabel("x (m)")
     fig.suptitle(scene.id)
     fig.tight_layout()
-    fig.savefig(path, dpi=110, bbox_inches="tight")
+    fig.legend(handles=_legend_handles(reach), loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=4, fontsize=8)
+    with replacing(path) as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return os.fspath(path)
+
+
+class _GifWriter(PillowWriter):
+    """:class:`~matplotlib.animation.PillowWriter` for a blitted figure, with one palette for every frame.
+
+    - ``grab_frame`` reads the Agg canvas as the caller last drew it (:func:`animate_slot_beliefs`
+      blits each step onto a background), where PillowWriter re-renders the whole figure per frame.
+    - One palette: :data:`COLORS` exactly, the rest fitted to the first frame. PIL's default fits a
+      palette per frame by pixel count, which turns the few red / green pedestrian pixels grey or orange.
+    """
+
+    def setup(self, fig: Figure, outfile: str | os.PathLike[str], dpi: float | None = None) -> None:
+        super().setup(fig, outfile, dpi=dpi)
+        self._quantized: list[Image.Image] = []
+        self._palette: Image.Image | None = None
+
+    def grab_frame(self, **savefig_kwargs: Any) -> None:
+        frame = Image.fromarray(np.asarray(self.fig.canvas.buffer_rgba())[..., :3])  # copies the canvas
+        if self._palette is None:
+            self._palette = _palette(frame)
+        self._quantized.append(frame.quantize(palette=self._palette, dither=Image.Dither.NONE))
+
+    def finish(self) -> None:
+        if not self._quantized:  # failed before the first frame: nothing to write, let that error show
+            return
+        first, *rest = self._quantized
+        first.save(self.outfile, save_all=True, append_images=rest, duration=round(1000 / self.fps), loop=0)
+
+
+def _palette(frame: Image.Image, size: int = 256) -> Image.Image:
+    """A ``P`` image holding a ``size``-colour palette: :data:`COLORS` and white, then ``frame``'s
+    median-cut colours."""
+    named = [tuple(round(255 * c) for c in to_rgb(v)) for v in (*COLORS.values(), "white")]
+    fitted = frame.quantize(colors=size - len(named), method=Image.Quantize.MEDIANCUT).getpalette()
+    colours = [c for rgb in named for c in rgb] + fitted[: 3 * (size - len(named))]
+    palette = Image.new("P", (1, 1))
+    palette.putpalette(colours + [0] * (3 * size - len(colours)))
+    return palette
+
+
+def animate_slot_beliefs(
+    scene: Scene,
+    output: Any,
+    path: str | os.PathLike[str],
+    reach: float = 20.0,
+    margin: float = 6.0,
+    fps: float = 10,
+    every: int = 1,
+    dpi: int = 80,
+) -> str:
+    """The belief figure as a GIF: steps ``0, every, 2 every, ...`` (``ceil(T / every)`` frames) of
+    ``scene``, each drawn as a panel of :func:`plot_slot_beliefs` is, in one fixed window (the ego's
+    positions over those steps and the pedestrians hidden at t = 0, plus ``margin`` m, grown to the
+    frame's aspect), titled with t and seconds, with the valid slots' ``P(I_m)`` (largest first and
+    their sum) under the axes. About 4 s for a 91-step synthetic scene, 8 s for a WOMD one.
+
+    Args:
+        output: a :class:`~navsds.inference.slot_filter.SlotFilterOutput` of ``scene`` (as for
+            :func:`plot_slot_beliefs`).
+        path: the GIF to write (replaced whole: an interrupt leaves the old file or none).
+        fps: frames per second of the GIF (> 0; GIF keeps a frame's time in hundredths of a second,
+            so e.g. 30 plays at 33).
+        every: draw every ``every``-th step (a positive integer).
+        dpi: pixels per inch (the figure is 8.95 inches wide).
+
+    Returns:
+        ``path``.
+
+    Raises:
+        ValueError: ``every`` or ``fps`` out of range, or ``scene`` has no ego track.
+    """
+    if isinstance(every, bool) or not isinstance(every, int | np.integer) or every < 1:
+        raise ValueError(f"every must be a positive integer, got {every!r}")
+    if isinstance(fps, bool) or not isinstance(fps, int | float | np.number) or not 0 < fps < math.inf:
+        raise ValueError(f"fps must be a positive finite number, got {fps!r}")
+    view = _BeliefView.of(scene, output, reach)
+    steps = range(0, view.num_steps, int(every))
+    fig, ax, window = _animation_figure(view.window(steps, margin), dpi)
+    fig.suptitle(scene.id, x=0.01, ha="left", fontsize=9)
+    info = fig.text(0.01, 0.01, "", fontsize=7, family="monospace", va="bottom")
+    handles = _legend_handles(reach)
+    fig.legend(handles=handles, loc="lower center", bbox_to_anchor=(0.5, 0.035), ncol=4, fontsize=7, frameon=False)
+    _frame_axes(ax, view, 0, window)
+    ax.set_xlabel("x (m)")
+    ax.set_title(" ")  # the background has no title; each frame draws its own
+    # blitting: the axes, ticks, legend and titles are rendered once; a frame restores them and draws
+    # only the step's artists (a third of the time of a full render, which is mostly text)
+    fig.canvas.draw()
+    background = fig.canvas.copy_from_bbox(fig.bbox)
+    writer = _GifWriter(fps=fps)
+    drawn: list[Artist] = []
+    with replacing(path) as tmp, writer.saving(fig, tmp, dpi):
+        for t in steps:
+            fig.canvas.restore_region(background)
+            for artist in drawn:
+                artist.remove()
+            drawn = _draw_beliefs_step(ax, view, t)
+            _frame_axes(ax, view, t, window)
+            info.set_text(view.p_text(t))
+            for artist in sorted(drawn, key=Artist.get_zorder):  # stable: the PNG's order within a zorder
+                ax.draw_artist(artist)
+            ax.draw_artist(ax.title)
+            fig.draw_artist(info)
+            writer.grab_frame()
+    return os.fspath(path)
+
+
+def _animation_figure(
+    window: tuple[np.ndarray, np.ndarray],
+    dpi: float,
+    width: float = 8.0,
+    heights: tuple[float, float] = (2.5, 8.0),
+) -> tuple[Figure, Axes, tuple[np.ndarray, np.ndarray]]:
+    """An Agg figure (no pyplot: blitting needs Agg whatever the backend) with one axes ``width``
+    inches wide and as tall as the window's aspect asks, bounded to ``heights`` (in); the window
+    grows about its centre (height or width) to fill such an axes at equal aspect, so no band of the
+    frame stays empty. Fixed room (not tight or constrained layout: every frame must have the same
+    size, the axes must not move) for the titles above and the legend and P(I) line below.
+
+    Returns:
+        (figure, axes, the grown window (lo [2], hi [2]) m).
+    """
+    w, h = window[1] - window[0]
+    ax_h = float(np.clip(width * h / w, *heights))
+    left, right, top, bottom = 0.75, 0.2, 0.55, 1.15  # inches
+    fig_w, fig_h = width + left + right, ax_h + top + bottom
+    fig = Figure(figsize=(fig_w, fig_h), dpi=dpi)
+    FigureCanvasAgg(fig)
+    ax = fig.add_axes((left / fig_w, bottom / fig_h, width / fig_w, ax_h / fig_h))
+    return fig, ax, _grown(window, width / ax_h)
+
+
+def _grown(window: tuple[np.ndarray, np.ndarray], aspect: float) -> tuple[np.ndarray, np.ndarray]:
+    """``window`` (lo [2], hi [2]) m grown about its centre, in width or height, to ``aspect`` =
+    width / height: it then fills an axes of that shape at equal aspect, no band of it left empty."""
+    lo, hi = window
+    size = hi - lo
+    size = np.maximum(size, [size[1] * aspect, size[0] / aspect])
+    centre = (lo + hi) / 2
+    return centre - size / 2, centre + size / 2
 
 
 def synthetic_scenes(num_scenes: int = 8, seed: int = 0) -> list[Scene]:
@@ -525,6 +810,7 @@ __all__ = [
     "CSV_COLUMNS",
     "METHODS",
     "METRICS",
+    "animate_slot_beliefs",
     "default_model",
     "gospa",
     "plot_slot_beliefs",

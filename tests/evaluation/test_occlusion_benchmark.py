@@ -1,16 +1,28 @@
 """The occlusion benchmark: on synthetic scene 0 (pedestrian 14 hidden ahead of a parked car steps out
 at step 43) the slot filter is better calibrated than the fixed prior and has a belief at reveal the
-unaware tracker lacks; GOSPA matches hand-computed values; the outputs' format; skipped scenes."""
+unaware tracker lacks; GOSPA matches hand-computed values; the outputs' format; skipped scenes; the
+belief figure (PNG) and its animation (GIF)."""
 
 import csv
+import itertools
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from navsds.datasets.synthetic import generate_scene
 from navsds.datasets.types import Scene, make_tracks
-from navsds.evaluation.experiments.occlusion import CSV_COLUMNS, METHODS, METRICS, gospa, run_occlusion
+from navsds.evaluation.experiments import occlusion
+from navsds.evaluation.experiments.occlusion import (
+    CSV_COLUMNS,
+    METHODS,
+    METRICS,
+    animate_slot_beliefs,
+    gospa,
+    run_occlusion,
+)
 
 
 def _cars_only(ego: bool) -> Scene:
@@ -93,8 +105,74 @@ def test_csv_columns_method_names_and_skipped_scenes(result):
     assert "## overall" in md and "## synthetic-0-0000" in md and "| brier |" in md
 
 
-def test_the_belief_figure_is_written(result):
+def _frames(path) -> list[np.ndarray]:
+    """Every frame of the GIF at ``path`` as RGB [H, W, 3]."""
+    with Image.open(path) as im:
+        assert im.format == "GIF"
+        frames = []
+        for i in range(im.n_frames):
+            im.seek(i)
+            frames.append(np.asarray(im.convert("RGB")))
+    return frames
+
+
+def test_the_belief_figure_and_its_animation_are_written(result):
     out, _, _ = result
     png = out / "slot_beliefs.png"
     assert png.exists() and png.stat().st_size > 20_000
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    frames = _frames(out / "slot_beliefs.gif")
+    assert len(frames) == 91  # every step of the 91-step scene
+    assert frames[0].shape == frames[-1].shape and (frames[0] != frames[-1]).any()
+    assert not list(out.glob("*.tmp*"))  # written whole, then renamed
+
+
+def _beliefs(steps: int) -> SimpleNamespace:
+    """Two slots behind the parked car of :func:`_cars_only`, P(I) rising from 0 to 1 (what the
+    figure reads of a SlotFilterOutput)."""
+    p = np.linspace(0.0, 1.0, steps)
+    return SimpleNamespace(
+        p_exists=np.stack([p, 1 - p], -1),
+        mean=np.broadcast_to([[12.0, -6.5], [16.0, -7.0]], (steps, 2, 2)),
+        cov=np.broadcast_to(0.5 * np.eye(2), (steps, 2, 2, 2)),
+        slot_valid=np.ones((steps, 2), bool),
+    )
+
+
+@pytest.mark.parametrize("every, count", [(4, 8), (30, 1)])
+def test_animation_has_a_frame_every_few_steps(tmp_path, every, count):
+    scene = _cars_only(ego=True)  # 30 steps
+    path = animate_slot_beliefs(scene, _beliefs(30), tmp_path / "beliefs.gif", every=every, fps=5)
+    frames = _frames(path)
+    assert len(frames) == count  # ceil(30 / every): steps 0, every, 2 every, ...
+    assert all((a != b).any() for a, b in itertools.pairwise(frames))  # the ego moves, t ticks
+    with Image.open(path) as im:
+        assert im.info["duration"] == 200  # ms at 5 fps
+
+
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [({"every": 0}, "every"), ({"every": 1.5}, "every"), ({"fps": 0}, "fps"), ({"fps": math.inf}, "fps")],
+)
+def test_animation_rejects_a_bad_every_or_fps(tmp_path, kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        animate_slot_beliefs(_cars_only(ego=True), _beliefs(30), tmp_path / "beliefs.gif", **kwargs)
+    assert not list(tmp_path.iterdir())
+
+
+def test_an_interrupted_animation_keeps_the_old_file(tmp_path, monkeypatch):
+    path = tmp_path / "beliefs.gif"
+    path.write_bytes(b"old")
+    calls = []
+
+    def interrupted(*args):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return draw(*args)
+
+    draw = occlusion._draw_beliefs_step
+    monkeypatch.setattr(occlusion, "_draw_beliefs_step", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        animate_slot_beliefs(_cars_only(ego=True), _beliefs(30), path)
+    assert path.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["beliefs.gif"]
