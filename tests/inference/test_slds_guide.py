@@ -1,5 +1,6 @@
 """Laplace-EM guide: exact in the linear-Gaussian case (Kalman smoother), parameter recovery and a
-rising ELBO on a known rSLDS (the shared K = 4 benchmark data, subset)."""
+rising ELBO on a known rSLDS (the shared K = 4 benchmark data, subset), and the K = 10 rSLDS's
+dynamics and recurrence recovered from its true states (the observed-state variant: exact EM)."""
 
 from pathlib import Path
 
@@ -22,6 +23,7 @@ from navsds.inference.lds import (
 from navsds.models.slds import SLDS, SLDSParams, Transitions, dynamics_log_lik
 
 BENCH = Path("/work/shared/bench/rslds_small_recurrent.npz")
+BENCH_K10 = Path("/work/shared/bench/rslds_full_recurrent.npz")
 
 
 def _single_state_case():
@@ -107,6 +109,35 @@ def test_recovers_a_known_rslds():
 
     rows, cols = linear_sum_assignment(-conf)
     assert conf[rows, cols].sum() / conf.sum() > 0.85
+
+
+@pytest.mark.slow
+def test_recovers_the_k10_rslds_dynamics_and_recurrence_from_its_states():
+    # The shared K = 10 data set (300 sequences x 91 steps, D = 4) with its true continuous states:
+    # the observed-state rSLDS, fitted by exact EM. Measured: state accuracy 0.991, largest error of
+    # an entry of A_k 0.028 and of b_k 0.105, next-state argmax agreement 0.934. With 2 segmentation
+    # restarts instead of 6 two true states share one fitted state (accuracy 0.88, A error 0.10): the
+    # restarts are what finds the right optimum.
+    from scipy.optimize import linear_sum_assignment
+
+    data = np.load(BENCH_K10)
+    x = jnp.asarray(data["x_train"])
+    model = SLDS(10, 4, 4, transitions=Transitions("recurrent"), emissions=None)
+    guide = SLDSGuide(model, lbfgs_steps=3, init_arhmm_iters=10, init_restarts=6)
+    fit = CAVI(model, guide).run(jax.random.PRNGKey(0), 25, x, progress_bar=False)
+    p = jax.tree_util.tree_map(np.asarray, fit.state.params)
+    z_true = data["z_train"].ravel()
+    conf = np.zeros((10, 10))
+    np.add.at(conf, (z_true, np.asarray(jnp.argmax(fit.state.marginals, -1)).ravel()), 1)
+    _, perm = linear_sum_assignment(-conf)  # true state k is fitted state perm[k]
+    assert conf[np.arange(10), perm].sum() / conf.sum() > 0.97
+    assert np.abs(p.A[perm] - data["As"]).max() < 0.05
+    assert np.abs(p.b[perm] - data["bs"]).max() < 0.15
+    # the recurrence boundaries: the most likely next state from every training (z, x) pair
+    xs, z_prev = np.asarray(x)[:, :-1].reshape(-1, 4), data["z_train"][:, :-1].ravel()
+    true_logits = data["log_Ps"][z_prev] + xs @ data["Rs"].T + data["r"]
+    fit_logits = p.trans_logits[perm][:, perm][z_prev] + xs @ p.R[perm].T + p.r[perm]
+    assert np.mean(true_logits.argmax(1) == fit_logits.argmax(1)) > 0.9
 
 
 def test_expected_dynamics_terms_equal_their_monte_carlo_average():
