@@ -51,7 +51,7 @@ from numpyro import handlers
 from numpyro.contrib.control_flow import scan
 
 TransitionKind = Literal["stationary", "recurrent", "recurrent_only"]
-EmissionKind = Literal["general", "identity"]
+EmissionKind = Literal["general", "identity", "orthogonal"]
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -209,11 +209,16 @@ class AffineGaussianDynamics:
 
 @dataclass(frozen=True)
 class GaussianEmissions:
-    """``y_t = C x_t + d + N(0, diag(s))``; ``kind`` "general" (C [N, D] learned) or "identity"
-    (C = I, needs N = D, d learned).
+    """``y_t = C x_t + d + N(0, diag(s))``; ``kind`` "general" (C [N, D] learned), "identity"
+    (C = I, needs N = D, d learned) or "orthogonal" (C [N, D] with orthonormal columns, C^T C = I,
+    needs N >= D: the latent state keeps the observations' units and scale, and is identifiable up to
+    a rotation only, not up to any invertible map).
 
     Prior: per output ``1/s_n ~ Gamma(noise_shape, noise_shape * noise_var)`` (mean 1/noise_var) and
-    ``[C_n d_n] | s_n ~ N(0, s_n / weight_precision I)``.
+    ``[C_n d_n] | s_n ~ N(0, s_n / weight_precision I)`` (general; identity and orthogonal: ``d_n`` alone).
+    Orthogonal: C is uniform (Haar) on the orthonormal N x D matrices, as the polar factor
+    ``C = M (M^T M)^-1/2`` of a site ``frame`` M [N, D] of independent standard normals; at point
+    parameters the site's value is C itself (its own polar factor).
     """
 
     kind: EmissionKind = "general"
@@ -222,8 +227,8 @@ class GaussianEmissions:
     weight_precision: float = 1e-2
 
     def __post_init__(self) -> None:
-        if self.kind not in ("general", "identity"):
-            raise ValueError(f"emissions kind must be 'general' or 'identity', got {self.kind!r}")
+        if self.kind not in ("general", "identity", "orthogonal"):
+            raise ValueError(f"emissions kind must be 'general', 'identity' or 'orthogonal', got {self.kind!r}")
         if self.noise_var <= 0 or self.noise_shape <= 0 or self.weight_precision <= 0:
             raise ValueError("GaussianEmissions: noise_var, noise_shape and weight_precision must be positive")
 
@@ -235,12 +240,28 @@ class GaussianEmissions:
             cols = d + 1 if self.kind == "general" else 1
             scale = jax.lax.rsqrt(self.weight_precision * prec)[:, None] * jnp.ones(cols)
             w = numpyro.sample("weights", dist.Normal(0.0, scale).to_event(1))
-        C = w[..., :d] if self.kind == "general" else jnp.broadcast_to(jnp.eye(n, d), (*w.shape[:-1], n, d))
+        if self.kind == "general":
+            C = w[..., :d]
+        elif self.kind == "orthogonal":
+            frame = numpyro.sample("frame", dist.Normal(jnp.zeros((n, d)), 1.0).to_event(2))
+            C = polar_factor(frame)
+        else:
+            C = jnp.broadcast_to(jnp.eye(n, d), (*w.shape[:-1], n, d))
         return C, w[..., -1], 1.0 / prec
 
     def site_values(self, params: SLDSParams) -> dict[str, jax.Array]:
         w = jnp.concatenate([params.C, params.d[:, None]], 1) if self.kind == "general" else params.d[:, None]
-        return {"precision": 1.0 / params.obs_var, "weights": w}
+        sites = {"precision": 1.0 / params.obs_var, "weights": w}
+        if self.kind == "orthogonal":
+            sites["frame"] = params.C
+        return sites
+
+
+def polar_factor(m: jax.Array) -> jax.Array:
+    """[..., N, D] the orthonormal polar factor ``U V^T`` of ``m`` [..., N, D] (SVD ``m = U S V^T``, N >= D):
+    the orthonormal matrix closest to ``m`` in Frobenius norm."""
+    u, _, vt = jnp.linalg.svd(m, full_matrices=False)
+    return u @ vt
 
 
 # --- the model ------------------------------------------------------------------------------------
@@ -282,6 +303,11 @@ class SLDS:
             raise ValueError("the observed-state variant (emissions=None) needs obs_dim == latent_dim")
         if self.emissions is not None and self.emissions.kind == "identity" and self.obs_dim != self.latent_dim:
             raise ValueError("identity emissions need obs_dim == latent_dim")
+        if self.emissions is not None and self.emissions.kind == "orthogonal" and self.obs_dim < self.latent_dim:
+            raise ValueError(
+                f"orthogonal emissions need obs_dim >= latent_dim (orthonormal columns), got N = {self.obs_dim}, "
+                f"D = {self.latent_dim}"
+            )
 
     @property
     def observed_state(self) -> bool:

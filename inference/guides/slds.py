@@ -53,6 +53,7 @@ from navsds.models.slds import (
     check_sequences,
     dynamics_log_lik,
     emission_log_lik,
+    polar_factor,
     transition_curvature,
     transition_log_lik,
     transition_log_probs,
@@ -148,6 +149,8 @@ class SLDSGuide:
         init_restarts: k-means + ARHMM restarts at initialisation (vmapped, seeds split from the
             ``init`` key); the one with the best exact ARHMM log joint on the PCA states is kept.
         fixed_params: skip the M-step (E-steps only: held-out scoring and prediction at fitted parameters).
+        orthogonal_sweeps: majorisation sweeps of the orthonormal C per M-step (orthogonal emissions;
+            warm-started from the last C, so a few suffice).
     """
 
     model: SLDS
@@ -158,6 +161,7 @@ class SLDSGuide:
     init_kmeans_iters: int = 20
     init_restarts: int = 1
     fixed_params: bool = False
+    orthogonal_sweeps: int = 10
 
     # --- q(z) ---------------------------------------------------------------------------------
 
@@ -280,15 +284,17 @@ class SLDSGuide:
         log_init = jnp.log(n0 + conc - 1.0 + 1e-300) - jnp.log(jnp.sum(n0 + conc - 1.0 + 1e-300))
         C, dd, obs_var = p.C, p.d, p.obs_var
         if m.emissions is not None:
-            C, dd, obs_var = self._emission_m_step(exx, mean, y, w)
+            C, dd, obs_var = self._emission_m_step(exx, mean, y, w, p)
         new = p._replace(
             log_init=log_init, init_mean=init_mean, init_cov=init_cov, A=A, b=b, Q=Q, C=C, d=dd, obs_var=obs_var
         )
         return self._transition_m_step(new, pair, xs)
 
-    def _emission_m_step(self, exx, mean, y, w):
+    def _emission_m_step(self, exx, mean, y, w, current: SLDSParams):
         em = self.model.emissions
         d = self.model.latent_dim
+        if em.kind == "orthogonal":
+            return self._orthogonal_emission_m_step(exx, mean, y, w, current)
         tot = jnp.sum(w)
         s_yy = jnp.einsum("bt,btn->n", w, y**2)
         if em.kind == "general":
@@ -317,6 +323,49 @@ class SLDSGuide:
         n = self.model.obs_dim
         C = weights[:, :d] if em.kind == "general" else jnp.eye(n, d)
         return C, weights[:, -1], 1.0 / prec
+
+    def _orthogonal_emission_m_step(self, exx, mean, y, w, current: SLDSParams):
+        """Orthonormal C, then d and the noise, raising the expected log joint (coordinate ascent).
+
+        With the noise precisions W = diag(1/s) of ``current`` held, the C-step minimises
+        ``f(C) = tr(W C S_xx C^T) - 2 tr(W B C^T)`` (S_xx = sum E[x x^T], B = sum (y - d) E[x]^T) over
+        C^T C = I. No closed form exists unless W is isotropic (orthogonal Procrustes); the quadratic
+        is majorised by its largest curvature L = max(W) lambda_max(S_xx), whose minimiser on the
+        orthonormal matrices is the polar factor of ``L C - W (C S_xx - B)``: each sweep lowers f,
+        and d (exact given C) follows it. Then the noise as in the general case."""
+        em = self.model.emissions
+        tot = jnp.sum(w)
+        s_xx = jnp.einsum("bt,btij->ij", w, exx)
+        s_x = jnp.einsum("bt,bti->i", w, mean)
+        s_y = jnp.einsum("bt,btn->n", w, y)
+        s_yx = jnp.einsum("bt,btn,bti->ni", w, y, mean)
+        s_yy = jnp.einsum("bt,btn->n", w, y**2)
+        noise_prec = 1.0 / current.obs_var
+        curvature = jnp.max(noise_prec) * jnp.linalg.eigvalsh(s_xx)[-1]
+        prior_prec = em.weight_precision
+
+        def offset(C):
+            return (s_y - C @ s_x) / (tot + prior_prec)
+
+        def sweep(C, _):
+            b = s_yx - offset(C)[:, None] * s_x[None, :]
+            half_gradient = noise_prec[:, None] * (C @ s_xx - b)
+            return polar_factor(curvature * C - half_gradient), None
+
+        C, _ = jax.lax.scan(sweep, current.C, None, length=self.orthogonal_sweeps)
+        dd = offset(C)
+        c_x = C @ s_x
+        psi = (
+            s_yy
+            - 2.0 * jnp.einsum("ni,ni->n", C, s_yx)
+            - 2.0 * dd * s_y
+            + jnp.einsum("ni,ij,nj->n", C, s_xx, C)
+            + 2.0 * dd * c_x
+            + (tot + prior_prec) * dd**2
+        )
+        a0, b0 = em.noise_shape, em.noise_shape * em.noise_var
+        prec = (a0 - 1.0 + 0.5 * (1.0 + tot)) / (b0 + 0.5 * psi)
+        return C, dd, 1.0 / prec
 
     def _transition_m_step(self, params: SLDSParams, pair: jax.Array, xs: jax.Array) -> SLDSParams:
         tr = self.model.transitions

@@ -20,7 +20,7 @@ from navsds.inference.lds import (
     block_sample,
     kalman_smoother,
 )
-from navsds.models.slds import SLDS, SLDSParams, Transitions, dynamics_log_lik
+from navsds.models.slds import SLDS, GaussianEmissions, SLDSParams, Transitions, dynamics_log_lik
 
 BENCH = Path("/work/shared/bench/rslds_small_recurrent.npz")
 BENCH_K10 = Path("/work/shared/bench/rslds_full_recurrent.npz")
@@ -138,6 +138,83 @@ def test_recovers_the_k10_rslds_dynamics_and_recurrence_from_its_states():
     true_logits = data["log_Ps"][z_prev] + xs @ data["Rs"].T + data["r"]
     fit_logits = p.trans_logits[perm][:, perm][z_prev] + xs @ p.R[perm].T + p.r[perm]
     assert np.mean(true_logits.argmax(1) == fit_logits.argmax(1)) > 0.9
+
+
+def _orthogonal_case(rng, b_count=30, t_count=60, n=5):
+    """A two-state rotating SLDS (D = 2) seen through an orthonormal C [n, 2] plus an offset and
+    noise of std 0.1: (y [B, T, n], C)."""
+    def rot(a):
+        return np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+
+    a = np.stack([0.98 * rot(0.15), 0.98 * rot(-0.3)])
+    b = np.array([[0.1, 0.0], [0.0, -0.1]])
+    c = np.linalg.qr(rng.normal(size=(n, 2)))[0]
+    x = np.zeros((b_count, t_count, 2))
+    for i in range(b_count):
+        z = 0
+        x[i, 0] = 2.0 * rng.normal(size=2)
+        for t in range(1, t_count):
+            z = z if rng.random() < 0.95 else 1 - z
+            x[i, t] = a[z] @ x[i, t - 1] + b[z] + 0.1 * rng.normal(size=2)
+    return x @ c.T + rng.normal(size=n) + 0.1 * rng.normal(size=(b_count, t_count, n)), c
+
+
+def test_orthogonal_emissions_recover_the_subspace_and_the_noise():
+    # measured: C^T C = I to 2e-16, largest error of C C^T 0.0034, noise variances 0.0097-0.0102
+    y, c = _orthogonal_case(np.random.default_rng(0))
+    model = SLDS(2, 2, 5, transitions=Transitions("stationary"),
+                 emissions=GaussianEmissions(kind="orthogonal", noise_var=0.01))
+    fit = CAVI(model, SLDSGuide(model, init_restarts=2)).run(jax.random.PRNGKey(0), 15, jnp.asarray(y),
+                                                              progress_bar=False)
+    c_fit = np.asarray(fit.state.params.C)
+    np.testing.assert_allclose(c_fit.T @ c_fit, np.eye(2), atol=1e-10)
+    # identifiable up to a rotation of the latent space: the column space, not C itself
+    assert np.abs(c_fit @ c_fit.T - c @ c.T).max() < 0.02
+    np.testing.assert_allclose(np.asarray(fit.state.params.obs_var), 0.01, rtol=0.1)
+    elbos = -np.asarray(fit.losses)
+    assert np.all(np.diff(elbos) > -1e-8 * np.abs(elbos[1:])), np.diff(elbos)
+
+
+def test_the_orthogonal_c_step_beats_every_random_orthonormal_c():
+    # q(x) moments held fixed; the M-step's (C, d, noise) against 500 random orthonormal C, each with
+    # its own optimal d and noise (closed forms written out here, not the guide's)
+    rng = np.random.default_rng(1)
+    n, d, b_count, t_count = 4, 2, 3, 20
+    mean = rng.normal(size=(b_count, t_count, d))
+    spread = rng.normal(size=(b_count, t_count, d, d)) * 0.3
+    exx = np.einsum("bti,btj->btij", mean, mean) + np.einsum("btik,btjk->btij", spread, spread)
+    y = mean @ rng.normal(size=(d, n)) + rng.normal(size=(b_count, t_count, n))
+    w = np.ones((b_count, t_count))
+    em = GaussianEmissions(kind="orthogonal", noise_var=0.5)
+    model = SLDS(1, d, n, emissions=em)
+    guide = SLDSGuide(model, orthogonal_sweeps=400)
+    start = SLDSParams(*[jnp.zeros(1)] * 9, C=jnp.eye(n, d), d=jnp.zeros(n), obs_var=jnp.ones(n))
+    c_ours, d_ours, var_ours = guide._orthogonal_emission_m_step(exx, mean, y, w, start)
+
+    def objective(c, var):
+        # the expected log joint in (C, d, noise) at the optimal d, with the Gamma and Normal priors
+        off = np.einsum("btn->n", y - mean @ c.T) / (w.sum() + em.weight_precision)
+        resid2 = (np.einsum("btn->n", (y - off) ** 2) - 2 * np.einsum("btn,bti,ni->n", y - off, mean, c)
+                  + np.einsum("ni,btij,nj->n", c, exx, c))
+        prec = 1.0 / var
+        a0, b0 = em.noise_shape, em.noise_shape * em.noise_var
+        lik = 0.5 * w.sum() * np.log(prec) - 0.5 * prec * resid2
+        prior = 0.5 * np.log(prec) - 0.5 * prec * em.weight_precision * off**2 + (a0 - 1) * np.log(prec) - b0 * prec
+        return float(np.sum(lik + prior)), off, resid2
+
+    def best_noise(c):
+        _, off, resid2 = objective(c, np.ones(n))
+        a0, b0 = em.noise_shape, em.noise_shape * em.noise_var
+        return (b0 + 0.5 * (resid2 + em.weight_precision * off**2)) / (a0 - 1 + 0.5 * (1 + w.sum()))
+
+    ours = objective(np.asarray(c_ours), np.asarray(var_ours))[0]
+    np.testing.assert_allclose(np.asarray(c_ours).T @ np.asarray(c_ours), np.eye(d), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(d_ours), objective(np.asarray(c_ours), np.ones(n))[1], atol=1e-10)
+    others = []
+    for _ in range(500):
+        c = np.linalg.qr(rng.normal(size=(n, d)))[0]
+        others.append(objective(c, best_noise(c))[0])
+    assert ours >= max(others) - 1e-9, (ours, max(others))
 
 
 def test_expected_dynamics_terms_equal_their_monte_carlo_average():

@@ -14,6 +14,7 @@ from numpyro.infer import Predictive
 from navsds.inference.guides.slds import SLDSGuide, observed_log_likelihood
 from navsds.models.slds import (
     SLDS,
+    GaussianEmissions,
     Transitions,
     dynamics_log_lik,
     transition_curvature,
@@ -188,6 +189,19 @@ def test_prior_and_posterior_predictive_sample_trajectories():
     s = Predictive(model, num_samples=5)(jax.random.PRNGKey(0), num_sequences=2, num_steps=8)
     assert s["slds/y"].shape == (5, 8, 2, 4) and s["slds/x"].shape == (5, 8, 2, 2)
     assert s["slds/z"].shape == (5, 8, 2)
+
+
+def test_orthogonal_emissions_have_orthonormal_columns_under_the_prior_and_score_as_their_sites():
+    model = SLDS(2, 2, 4, emissions=GaussianEmissions(kind="orthogonal"))
+    for seed in range(3):
+        p = prior_params(model, seed)
+        np.testing.assert_allclose(p.C.T @ p.C, np.eye(2), atol=1e-12)
+        # at point parameters the frame site is C itself (its own polar factor): the same parameters
+        sites = model.site_values(p)
+        again = handlers.substitute(handlers.seed(_params_fn(model), 1), data=sites)()
+        np.testing.assert_allclose(again.C, p.C, atol=1e-12)
+    with pytest.raises(ValueError, match="orthogonal emissions need obs_dim >= latent_dim"):
+        SLDS(2, 3, 2, emissions=GaussianEmissions(kind="orthogonal"))
 
 
 def test_bad_input_is_refused():
