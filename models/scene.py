@@ -8,7 +8,9 @@ Per step t (all sites prefixed by hand, no ``scope``: see the note on enumeratio
   identity observations ``o^obj_n ~ N(x_n, object_std^2)``, masked where not observed
   (``{name}/objects``). Their true boxes are taken to be the observed ones (the Dirac limit of the
   narrow identity observation), so the site's density is a constant and the occlusion polygons are
-  built from the observed boxes;
+  built from the observed boxes. "Observed" is the tracker's view: :func:`scene_inputs` includes a
+  vehicle that is hidden now but was seen within ``coast_seconds``, at its coasted box
+  (:func:`coast_boxes`; ``SceneTruth.object_coasted`` marks those rows);
 - the pedestrian slots and their observations, :class:`~navsds.models.association.PedestrianSlots`
   (its dynamics, visibility and association sub-models are arguments), given the step's prior
   :class:`~navsds.models.association.SlotPrior`: the polygon prior at t = 0, the filtered belief
@@ -48,8 +50,9 @@ class StepInputs(NamedTuple):
         ego_prev: [2] ego position at the previous step (metres).
         action: [2] ego velocity command (m/s).
         ego: [2] observed ego position.
-        boxes: [N, 5] observed object boxes (padding where not observed).
-        box_observed: [N] bool.
+        boxes: [N, 5] object boxes the tracker holds: observed now, or coasted while hidden
+            (:func:`scene_inputs`); padding elsewhere.
+        box_observed: [N] bool, the row holds a box (observed or coasted).
         flag: [L] o^I (0/1).
         obs: [L, 2] o^ped (metres; padding where the flag is 0).
     """
