@@ -27,8 +27,6 @@ deterministic geometry: they emit no sample sites.
 
 from __future__ import annotations
 
-import functools
-import operator
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -142,76 +140,59 @@ class Polygons(NamedTuple):
     valid: jax.Array
 
 
-def _first_true(flags: list[jax.Array]) -> jax.Array:
-    """Index of the first True of ``flags`` (each [...] bool), 0 where none is (``argmax``'s answer)."""
-    index = jnp.zeros(jnp.shape(flags[0]), jnp.int32)
-    for i in reversed(range(len(flags))):
-        index = jnp.where(flags[i], i, index)
-    return index
-
-
-def _take(values: list[jax.Array], index: jax.Array) -> jax.Array:
-    """``values[index]`` for a traced ``index`` into a short list, as a chain of selects (exact, no gather)."""
-    out = values[-1]
-    for i in reversed(range(len(values) - 1)):
-        out = jnp.where(index == i, values[i], out)
-    return out
-
-
 def _polygon(ego: jax.Array, box: jax.Array, reach: float) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The occlusion polygon of one box [5] seen from ``ego`` [2]; see :class:`Polygons`.
 
-    Written for ``vmap`` over boxes: the four corners are unrolled, so every quantity becomes a [K]
-    array and the whole construction is elementwise (an argmax and a gather over an axis of 4 cost
-    XLA more than the arithmetic). Everything is computed relative to the ego: the tangent tests, the
-    test that the ego is outside the box and the far points all come from the corners' offsets, with
-    one cosine and sine per box and no division. The optimisation barriers make XLA compute the
-    corners and the tangent indices once per box: without them it inlines them into each of the ten
-    vertex coordinates, and into the point-edge tests downstream, and repeats the work there
-    (measured: the construction of 5000 boxes 1.5-2x slower without them, a 100-frame batch 15-30 %)."""
+    Worked in the box's frame, where the faces the ego sees follow from which of the eight regions
+    around the box it is in: beyond one end or side (``|e_x| > l/2`` or ``|e_y| > w/2``, not both) it sees
+    that face, whose two corners are the tangent corners; beyond a corner (both) it sees the two faces
+    that meet there, and the tangent corners are that corner's two neighbours. So the tangents come
+    from the ego's signs in that frame, with no search over the corners: one cosine and sine, a handful
+    of selects, and every quantity elementwise over a ``vmap`` of boxes. Measured against a search
+    (six corner crosses, then a select chain per vertex): a 100-frame batch about 10 % faster, the same
+    polygons. Vertices are computed relative to the ego and shifted back last."""
     c, s = jnp.cos(box[2]), jnp.sin(box[2])
     half_l, half_w = 0.5 * box[3], 0.5 * box[4]
-    ox, oy = box[0] - ego[0], box[1] - ego[1]
-    signs = ((-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0))  # counter-clockwise, as box_corners
-    xs = [ox + c * (sx * half_l) - s * (sy * half_w) for sx, sy in signs]  # corner - ego, metres
-    ys = [oy + s * (sx * half_l) + c * (sy * half_w) for sx, sy in signs]
-    xs, ys = jax.lax.optimization_barrier((xs, ys))
-    # The left tangent corner L has every other corner on its right (clockwise): cross(rel_L, rel_j) <= 0.
-    # Seen from outside a convex box the angular span is below pi, so exactly one corner (up to ties on
-    # a sight line through two corners) has all four crosses of one sign. The six crosses i < j are
-    # computed once (cross(j, i) = -cross(i, j)); the diagonal is never used, not trusted to be 0:
-    # under jit XLA may fuse a*b - c*d into an FMA, which leaves a rounding residue of either sign.
-    upper = {(i, j): xs[i] * ys[j] - ys[i] * xs[j] for i in range(4) for j in range(i + 1, 4)}
+    dx, dy = ego[0] - box[0], ego[1] - box[1]
+    ex, ey = c * dx + s * dy, c * dy - s * dx  # the ego in the box frame, metres
+    # On a face's line (|e_x| = l/2, say) the sight line through that face's corners grazes the face: the
+    # farther corner is the tangent one, as beyond the corner, and as the convex hull of the shapely
+    # construction has it (it drops the nearer, collinear corner). Hence >= here, > in `ok`.
+    out_x, out_y = jnp.abs(ex) >= half_l, jnp.abs(ey) >= half_w
+    sx, sy = jnp.where(ex > 0, 1.0, -1.0), jnp.where(ey > 0, 1.0, -1.0)
+    at_corner = out_x & out_y
+    # The tangent corners a, b as signs of (l/2, w/2): beyond a corner its two neighbours, beyond a face
+    # that face's two corners (in either order; sorted below).
+    ax = jnp.where(out_x, sx, 1.0)
+    ay = jnp.where(out_x, jnp.where(out_y, -sy, -1.0), sy)
+    bx = jnp.where(out_y, -ax, ax)
+    by = jnp.where(out_y, sy, 1.0)
+    pax, pay = ax * half_l - ex, ay * half_w - ey  # corner - ego, box frame
+    pbx, pby = bx * half_l - ex, by * half_w - ey
+    # The left tangent L has the other on its right (clockwise): cross(L - ego, R - ego) < 0.
+    swap = pax * pby - pay * pbx > 0.0
+    lx, ly = jnp.where(swap, pbx, pax), jnp.where(swap, pby, pay)
+    rx, ry = jnp.where(swap, pax, pbx), jnp.where(swap, pay, pby)
+    # Counter-clockwise from L to R along the faces the ego sees: through the corner it faces, if any;
+    # otherwise R is repeated (a zero-length edge).
+    mx = jnp.where(at_corner, sx * half_l - ex, rx)
+    my = jnp.where(at_corner, sy * half_w - ey, ry)
 
-    def cross(i: int, j: int) -> jax.Array:
-        return upper[i, j] if i < j else -upper[j, i]
-
-    others = [[j for j in range(4) if j != i] for i in range(4)]
-    is_left = [functools.reduce(operator.and_, [cross(i, j) <= 0.0 for j in others[i]]) for i in range(4)]
-    is_right = [functools.reduce(operator.and_, [cross(i, j) >= 0.0 for j in others[i]]) for i in range(4)]
-    # The ego is strictly outside the convex box iff it is strictly right of some counter-clockwise
-    # edge i -> i+1, and cross(v_{i+1} - v_i, ego - v_i) = cross(rel_i, rel_{i+1}).
-    outside = functools.reduce(operator.or_, [cross(i, (i + 1) % 4) < 0.0 for i in range(4)])
-    left, right = jax.lax.optimization_barrier((_first_true(is_left), _first_true(is_right)))
-    # Counter-clockwise from L to R runs along the faces the ego sees: two or three corners.
-    near = (right - left) % 4 + 1
     # x and y apart, not [2]-vectors: with vectors (and jnp.linalg.norm, a reduction) a batch of frames
     # measured about 25 % slower
+    def world(u: jax.Array, v: jax.Array) -> tuple[jax.Array, jax.Array]:
+        return c * u - s * v, s * u + c * v
 
-    def corner(index: jax.Array) -> tuple[jax.Array, jax.Array]:
-        return _take(xs, index), _take(ys, index)
-
-    def far(x: jax.Array, y: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def far(u: jax.Array, v: jax.Array) -> tuple[jax.Array, jax.Array]:
         # the corner pushed `reach` metres further along its sight line from the ego
-        scale = 1.0 + reach * jax.lax.rsqrt(x * x + y * y)
-        return scale * x, scale * y
+        scale = 1.0 + reach * jax.lax.rsqrt(u * u + v * v)
+        return world(scale * u, scale * v)
 
-    v0, v1 = corner(left), corner((left + 1) % 4)
-    v2 = tuple(jnp.where(near == 3, u, w) for u, w in zip(corner((left + 2) % 4), v1, strict=True))
-    relative = jnp.stack([jnp.stack(v) for v in (v0, v1, v2, far(*corner(right)), far(*v0))])
-    edge_valid = jnp.array([True, False, True, True, True]) | (near == 3)
+    relative = jnp.stack([jnp.stack(v) for v in (world(lx, ly), world(mx, my), world(rx, ry), far(rx, ry),
+                                                 far(lx, ly))])
+    edge_valid = jnp.array([True, False, True, True, True]) | at_corner
     # The box must have an area and the ego must be outside it, or there is no shadow to speak of.
-    ok = (box[3] > 0) & (box[4] > 0) & outside & (near >= 2) & (near <= 3)
+    ok = (box[3] > 0) & (box[4] > 0) & ((jnp.abs(ex) > half_l) | (jnp.abs(ey) > half_w))
     return relative + ego, edge_valid, ok
 
 

@@ -143,6 +143,18 @@ def _ethucy(args: argparse.Namespace) -> int:
     return 0
 
 
+def _prior_exists(text: str) -> float | str:
+    if text == "fit":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a probability or 'fit', got {text!r}") from None
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a probability in (0, 1), got {value}")
+    return value
+
+
 def _occlusion_run(args: argparse.Namespace) -> int:
     import jax
 
@@ -153,7 +165,7 @@ def _occlusion_run(args: argparse.Namespace) -> int:
         scenes = list(iter_scenes(args.data, args.format))
     else:
         scenes = synthetic_scenes(args.scenes, args.seed)
-    run_occlusion(scenes, args.out, model=default_model(args.num_objects))
+    run_occlusion(scenes, args.out, model=default_model(args.num_objects), prior_exists=args.prior_exists)
     print((Path(args.out) / "occlusion.md").read_text())
     # the figures exist only where some scene had a revealed hidden pedestrian
     names = ["occlusion.csv", "occlusion.md", "slot_beliefs.png", "slot_beliefs.gif"]
@@ -267,6 +279,14 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=8,
         help="closest observed vehicles per step in the scene model (8; WOMD needs ~30)",
+    )
+    occ_run.add_argument(
+        "--prior-exists",
+        type=_prior_exists,
+        default=None,
+        metavar="P|fit",
+        help="the slots' t = 0 existence prior: a probability, or 'fit': cross-fitted on the data, each half of "
+        "the scenes with the slot occupancy rate of the other half (default: the model's, 0.5)",
     )
     occ_run.set_defaults(run=_occlusion_run)
 

@@ -53,3 +53,10 @@ def test_occlusion_run_writes_the_benchmark_tables(tmp_path, capsys):
     header = (tmp_path / "occlusion.csv").read_text().splitlines()[0]
     assert header == "scene,method,metric,value"
     assert (tmp_path / "occlusion.md").exists()
+
+
+@pytest.mark.parametrize("value", ["1.5", "0", "often"])
+def test_occlusion_run_refuses_a_bad_existence_prior(capsys, value):
+    with pytest.raises(SystemExit):
+        main(["occlusion", "run", "--prior-exists", value])
+    assert "--prior-exists" in capsys.readouterr().err

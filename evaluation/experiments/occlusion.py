@@ -70,13 +70,14 @@ knows the N closest: a target hidden by a farther car is unslotted).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import matplotlib.pyplot as plt
@@ -224,6 +225,76 @@ def _baseline(
     return _Beliefs(p, mean, cov, gets)
 
 
+class SlotLabels(NamedTuple):
+    """The truth a scene's slots are scored against (module docstring, "the slot-to-truth matching").
+
+    Attributes:
+        inputs, truth: :func:`~navsds.models.scene.scene_inputs` of the scene.
+        valid: [M] bool, the slot has a region at t = 0.
+        occupied: [M] bool, a target is matched to the slot (``y_m = 1``).
+        slot_of: [P] int, the slot matched to each of ``truth.pedestrian_index``'s pedestrians, -1 none.
+        target: [P] bool, the pedestrian is a target (valid and hidden at step 0).
+    """
+
+    inputs: Any
+    truth: Any
+    valid: np.ndarray
+    occupied: np.ndarray
+    slot_of: np.ndarray
+    target: np.ndarray
+
+
+def slot_labels(scene: Scene, model: SceneModel) -> SlotLabels:
+    """Greedy Mahalanobis matching of the targets' step-0 positions to the t = 0 slot priors, closest
+    pair first, at most one target per slot, gated at ``GATE`` = 9.21 (module docstring)."""
+    inputs, truth = scene_inputs(scene, model)
+    prior = model.initial_prior(inputs.step(0))
+    valid = np.asarray(prior.logit_exists) > -1e29
+    mean0, cov0 = np.asarray(prior.mean)[:, :2], np.asarray(prior.cov)[:, :2, :2]
+    ped = np.asarray(truth.pedestrian_index)
+    pos, ped_valid = scene.tracks.positions[ped], scene.tracks.valid[ped]
+    target = np.asarray(truth.new) & ped_valid[:, 0]
+    d2 = np.stack([_mahalanobis2(pos[i, 0], mean0, cov0) for i in range(len(ped))]) if len(ped) else np.zeros((0, 0))
+    d2 = np.where(target[:, None] & valid[None], d2, np.inf)
+    occupied = np.zeros(len(valid), bool)
+    slot_of = np.full(len(ped), -1)
+    for flat in np.argsort(d2, axis=None):
+        i, m = np.unravel_index(flat, d2.shape)
+        if not np.isfinite(d2[i, m]) or d2[i, m] > GATE:
+            break
+        if slot_of[i] < 0 and not occupied[m]:
+            slot_of[i], occupied[m] = m, True
+    return SlotLabels(inputs, truth, valid, occupied, slot_of, target)
+
+
+def occupancy_rate(scenes: Iterable[Scene], model: SceneModel) -> tuple[float, int, int]:
+    """The empirical-Bayes existence prior of ``scenes``: the posterior mean of the rate at which a t = 0
+    slot holds a hidden pedestrian, under a uniform Beta(1, 1) prior, ``(occupied + 1) / (slots + 2)``.
+
+    Scenes without an ego or pedestrians are passed over, as :func:`run_occlusion` does.
+
+    Returns:
+        ``(rate, occupied, slots)``: the rate, and the occupied and valid slots counted.
+    """
+    occupied = slots = 0
+    for scene in scenes:
+        if not _scorable(scene):
+            continue
+        labels = slot_labels(scene, model)
+        occupied += int(labels.occupied.sum())
+        slots += int(labels.valid.sum())
+    return (occupied + 1) / (slots + 2), occupied, slots
+
+
+def with_prior_exists(model: SceneModel, prior_exists: float) -> SceneModel:
+    """``model`` with its slots' t = 0 existence prior replaced."""
+    return dataclasses.replace(model, pedestrians=dataclasses.replace(model.pedestrians, prior_exists=prior_exists))
+
+
+def _scorable(scene: Scene) -> bool:
+    return scene.tracks.ego_index is not None and len(scene.tracks.roles()[2]) > 0
+
+
 def score_scene(
     scene: Scene, model: SceneModel, methods: Sequence[str] = METHODS
 ) -> tuple[dict[str, dict[str, tuple[float, float]]], dict[str, Any]]:
@@ -234,30 +305,18 @@ def score_scene(
         ``sum / count`` (``sum`` for the counts) and ``extras`` holds the inputs, truth and the
         ``slots`` filter output (for the figure).
     """
-    inputs, truth = scene_inputs(scene, model)
+    labels = slot_labels(scene, model)
+    inputs, truth, valid, occupied, slot_of, target = (
+        labels.inputs, labels.truth, labels.valid, labels.occupied, labels.slot_of, labels.target)
     out = jax.tree_util.tree_map(np.asarray, _runner(model)(inputs))
-    t_count, m_count = out.p_exists.shape
+    t_count = out.p_exists.shape[0]
     prior = model.initial_prior(inputs.step(0))
-    valid = np.asarray(prior.logit_exists) > -1e29
     p0 = np.asarray(prior.p_exists)
     mean0, cov0 = np.asarray(prior.mean)[:, :2], np.asarray(prior.cov)[:, :2, :2]
 
     tracks = scene.tracks
     ped = np.asarray(truth.pedestrian_index)
     pos, ped_valid = tracks.positions[ped], tracks.valid[ped]  # [P, T, 2], [P, T]
-    target = np.asarray(truth.new) & ped_valid[:, 0]
-
-    # slot labels: greedy Mahalanobis matching of the targets' step-0 positions (module docstring)
-    d2 = np.stack([_mahalanobis2(pos[i, 0], mean0, cov0) for i in range(len(ped))]) if len(ped) else np.zeros((0, 0))
-    d2 = np.where(target[:, None] & valid[None], d2, np.inf)
-    occupied = np.zeros(m_count, bool)
-    slot_of = np.full(len(ped), -1)
-    for flat in np.argsort(d2, axis=None):
-        i, m = np.unravel_index(flat, d2.shape)
-        if not np.isfinite(d2[i, m]) or d2[i, m] > GATE:
-            break
-        if slot_of[i] < 0 and not occupied[m]:
-            slot_of[i], occupied[m] = m, True
 
     # reports per agent (perfect identities from the sensor's ground truth): [(t, y)] in time order
     obs = np.asarray(inputs.obs)
@@ -393,15 +452,23 @@ def run_occlusion(
     figure: bool = True,
     progress: bool = True,
     animation: bool = True,
+    prior_exists: float | str | None = None,
 ) -> list[dict]:
     """Score every scene (module docstring) and write ``occlusion.csv`` / ``occlusion.md`` (and,
     with ``figure``, ``slot_beliefs.png`` of the first scene where the slot filter catches a revealed
     target, or failing that the first with a revealed target, and with ``animation`` too,
     ``slot_beliefs.gif``: every step of that scene) to ``out_dir``.
 
+    ``prior_exists``: the slots' t = 0 existence prior, for ``slots`` and ``fixed_prior`` alike: a
+    number, ``None`` for the model's own, or ``"fit"``, cross-fitted: the scorable scenes are split
+    into two folds by position (even, odd), and each fold is filtered with :func:`occupancy_rate` of the
+    other, so no scene's prior has seen its own truth. The priors used are rows ``prior_exists``
+    (``prior_exists_even`` / ``_odd`` when fitted) with method ``all``.
+
     Returns:
         the CSV rows, dicts with keys ``scene, method, metric, value`` (``scene == "all"``: pooled;
-        ``method == "all"``: the counts ``scenes_scored``, ``skipped_no_ego``, ``skipped_no_pedestrians``).
+        ``method == "all"``: the counts ``scenes_scored``, ``skipped_no_ego``, ``skipped_no_pedestrians``,
+        and the priors).
     """
     unknown = set(methods) - set(METHODS)
     if unknown:
@@ -409,7 +476,23 @@ def run_occlusion(
     model = default_model() if model is None else model
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    counts = {"scenes_scored": 0, "skipped_no_ego": 0, "skipped_no_pedestrians": 0}
+    counts: dict[str, float] = {"scenes_scored": 0, "skipped_no_ego": 0, "skipped_no_pedestrians": 0}
+    if prior_exists == "fit":
+        scenes = list(scenes)
+        scorable = [scene for scene in scenes if _scorable(scene)]
+        if len(scorable) < 2:
+            raise ValueError(f"prior_exists='fit' needs at least 2 scenes with an ego and pedestrians, got "
+                             f"{len(scorable)}")
+        fold_of = {id(scene): i % 2 for i, scene in enumerate(scorable)}
+        fold_models = [with_prior_exists(model, occupancy_rate(scorable[1 - f::2], model)[0]) for f in (0, 1)]
+        counts["prior_exists_even"] = fold_models[0].pedestrians.prior_exists
+        counts["prior_exists_odd"] = fold_models[1].pedestrians.prior_exists
+    elif isinstance(prior_exists, str):
+        raise ValueError(f"prior_exists must be a number in (0, 1), None or 'fit', got {prior_exists!r}")
+    else:
+        if prior_exists is not None:
+            model = with_prior_exists(model, float(prior_exists))
+        counts["prior_exists"] = model.pedestrians.prior_exists
     per_scene: dict[str, dict] = {}
     rows: list[dict] = []
     plotted = 0  # the figure's scene so far: 0 none, 1 a revealed target, 2 a revealed target caught
@@ -419,7 +502,8 @@ def run_occlusion(
         elif len(scene.tracks.roles()[2]) == 0:
             counts["skipped_no_pedestrians"] += 1
         else:
-            scores, extras = score_scene(scene, model, methods)
+            scene_model = fold_models[fold_of[id(scene)]] if prior_exists == "fit" else model
+            scores, extras = score_scene(scene, scene_model, methods)
             key, n = scene.id, 1
             while key in per_scene:  # the same scenario from two sources: keep both rows apart
                 n += 1
@@ -810,11 +894,15 @@ __all__ = [
     "CSV_COLUMNS",
     "METHODS",
     "METRICS",
+    "SlotLabels",
     "animate_slot_beliefs",
     "default_model",
     "gospa",
+    "occupancy_rate",
     "plot_slot_beliefs",
     "run_occlusion",
     "score_scene",
+    "slot_labels",
     "synthetic_scenes",
+    "with_prior_exists",
 ]

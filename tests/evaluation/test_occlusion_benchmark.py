@@ -176,3 +176,44 @@ def test_an_interrupted_animation_keeps_the_old_file(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         animate_slot_beliefs(_cars_only(ego=True), _beliefs(30), path)
     assert path.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["beliefs.gif"]
+
+
+def test_a_fitted_existence_prior_comes_from_the_other_half_of_the_scenes(tmp_path, monkeypatch):
+    scenes = [_cars_only(ego=True), generate_scene(0, 0), generate_scene(1, 0), generate_scene(2, 0)]
+    model = occlusion.default_model()
+    used = {}
+    score = occlusion.score_scene
+
+    def recording(scene, scene_model, methods):
+        used[scene.id] = scene_model.pedestrians.prior_exists
+        return score(scene, scene_model, methods)
+
+    monkeypatch.setattr(occlusion, "score_scene", recording)
+    rows = run_occlusion(scenes, tmp_path, model=model, prior_exists="fit", progress=False, figure=False)
+    v = {(r["scene"], r["method"], r["metric"]): r["value"] for r in rows}
+    # the scene without pedestrians is in no fold; the three scorable ones go even, odd, even
+    even, odd = occlusion.occupancy_rate(scenes[2:3], model)[0], occlusion.occupancy_rate(scenes[1::2], model)[0]
+    assert used == {scenes[1].id: even, scenes[2].id: odd, scenes[3].id: even}
+    assert v["all", "all", "prior_exists_even"] == even and v["all", "all", "prior_exists_odd"] == odd
+    assert v["all", "all", "skipped_no_pedestrians"] == 1 and v["all", "all", "scenes_scored"] == 3
+
+
+def test_the_occupancy_rate_counts_matched_slots_with_a_uniform_prior():
+    model = occlusion.default_model()
+    scenes = [generate_scene(0, 0), generate_scene(1, 0), _cars_only(ego=True)]
+    labels = [occlusion.slot_labels(s, model) for s in scenes[:2]]
+    occupied = sum(int(lab.occupied.sum()) for lab in labels)
+    slots = sum(int(lab.valid.sum()) for lab in labels)
+    assert occupied > 0 and slots > occupied
+    # every occupied slot is valid and holds exactly one target
+    for lab in labels:
+        assert not (lab.occupied & ~lab.valid).any()
+        assert sorted(lab.slot_of[lab.slot_of >= 0]) == sorted(np.flatnonzero(lab.occupied))
+        assert lab.target[lab.slot_of >= 0].all()
+    assert occlusion.occupancy_rate(scenes, model) == ((occupied + 1) / (slots + 2), occupied, slots)
+
+
+@pytest.mark.parametrize(("prior", "message"), [("mean", "prior_exists must be"), ("fit", "at least 2 scenes")])
+def test_a_bad_existence_prior_is_refused(tmp_path, prior, message):
+    with pytest.raises(ValueError, match=message):
+        run_occlusion([generate_scene(0, 0), _cars_only(ego=True)], tmp_path, prior_exists=prior, progress=False)

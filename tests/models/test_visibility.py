@@ -58,6 +58,25 @@ def test_jax_polygons_agree_with_shapely_on_20000_random_points_and_2000_boxes()
     np.testing.assert_array_equal(got[away], want[away])
 
 
+@pytest.mark.parametrize("ego", [(0.0, 1.0), (0.0, -1.0), (10.0, 6.0), (12.0, 6.0), (8.0, -5.0), (20.0, -1.0),
+                                 (20.0, 0.0), (3.0, 3.0)])
+@pytest.mark.parametrize("length_width", [(4.0, 2.0), (2.0, 4.0)])
+def test_an_ego_on_a_face_line_gets_shapelys_polygon(ego, length_width):
+    # A sight line through two corners at once (the ego on the extension of a face): the tie that random
+    # boxes never produce, and where "the tangent corner" could be either (the farther one is meant: the
+    # shadow then reaches `reach` beyond the whole box). Axis-aligned so that the tie is exact in floats.
+    box = np.array([[10.0, 0.0, 0.0, *length_width]])
+    xs, ys = np.meshgrid(np.linspace(-10, 40, 101) + 0.013, np.linspace(-20, 20, 81) + 0.007)
+    points = np.column_stack([xs.ravel(), ys.ravel()])
+    polygon = shapely_polygons(np.array(ego), box, reach=20.0)[0]
+    away = shapely.distance(polygon.exterior, shapely.points(points)) > 1e-3
+    got = np.asarray(OcclusionPolygons(20.0).hidden(jnp.array(ego), BoxOccluders(jnp.asarray(box), jnp.ones(1, bool)),
+                                                    jnp.asarray(points)))
+    want = shapely_hidden(np.array(ego), box, points, reach=20.0)
+    assert want[away].sum() > 50
+    np.testing.assert_array_equal(got[away], want[away])
+
+
 def test_hidden_over_time_matches_shapely_with_many_boxes_per_step():
     rng = np.random.default_rng(1)
     t, k, p = 6, 8, 300
