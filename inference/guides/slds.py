@@ -134,6 +134,30 @@ def expected_emission_log_lik(params: SLDSParams, mean: jax.Array, cov: jax.Arra
 # --- the guide ------------------------------------------------------------------------------------
 
 
+def _noise_from_residual_lag(params: SLDSParams, marg: jax.Array, x0: jax.Array, valid: jax.Array,
+                             C: jax.Array) -> jax.Array:
+    """[N] a moment estimate of the emission noise variance from an ARHMM fitted to noisy states.
+
+    When the states ``x0`` [B, T, D] are the noisy projections ``x + e`` (PCA keeps every direction
+    when N = D, so it leaves no residual to read the noise from), the ARHMM's one-step residuals
+    ``r_t = x0_t - A x0_{t-1} - b = w_t + e_t - A e_{t-1}`` are correlated at lag one:
+    ``E[r_t r_{t-1}^T] = -A S`` (S the noise covariance in the latent frame), whatever the dynamics
+    noise w. So ``S = -A^-1 E[r_t r_{t-1}^T]`` with A the marginals' average dynamics matrix, mapped to
+    the observations by ``C`` [N, D] and read on the diagonal; negative where there is no such
+    signature (then the caller's floor stands). Without it the emission noise starts at its floor, the
+    dynamics noise absorbs the observation noise, and Laplace-EM spends tens of sweeps moving it back.
+    ``marg`` [B, T, K] the ARHMM's q(z), ``valid`` [B, T]."""
+    pred = jnp.einsum("kde,bte->btkd", params.A, x0[:, :-1]) + params.b
+    resid = x0[:, 1:] - jnp.einsum("btk,btkd->btd", marg[:, 1:], pred)  # [B, T-1, D], r_t for t >= 1
+    pair = (valid[:, 2:] & valid[:, 1:-1] & valid[:, :-2]).astype(x0.dtype)
+    lag = jnp.einsum("bt,btd,bte->de", pair, resid[:, 1:], resid[:, :-1]) / jnp.maximum(jnp.sum(pair), 1.0)
+    weights = jnp.einsum("btk,bt->k", marg[:, 2:], pair)
+    a_mean = jnp.einsum("k,kde->de", weights, params.A) / jnp.maximum(jnp.sum(weights), 1.0)
+    s_latent = -jnp.linalg.solve(a_mean, lag)
+    s_latent = 0.5 * (s_latent + s_latent.T)
+    return jnp.einsum("nd,de,ne->n", C, s_latent, C)
+
+
 @dataclass(frozen=True)
 class SLDSGuide:
     """Laplace-EM CAVI guide of an :class:`SLDS` (see the module docstring).
@@ -563,6 +587,8 @@ class SLDSGuide:
         scores = jax.vmap(lambda s: arhmm.elbo(s, x0, valid))(states)
         best = jnp.argmax(jnp.where(jnp.isfinite(scores), scores, -jnp.inf))
         state = jax.tree_util.tree_map(lambda a: a[best], states)
+        if not m.observed_state and m.emissions.kind != "identity":
+            obs_var = jnp.maximum(obs_var, _noise_from_residual_lag(state.params, state.marginals, x0, valid, C))
         params = state.params._replace(C=C, d=dd, obs_var=obs_var)
         state = state._replace(params=params, rng_key=key_arhmm)
         if m.observed_state:

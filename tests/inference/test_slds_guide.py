@@ -251,3 +251,47 @@ def test_expected_dynamics_terms_equal_their_monte_carlo_average():
 
     exact, mc, se = both(jax.random.PRNGKey(0))
     assert np.all(np.abs(np.asarray(exact - mc)) < 4 * np.asarray(se) + 1e-9)
+
+
+def test_the_lag_one_residual_correlation_reads_the_observation_noise():
+    # Noisy states x0 = x + e of a known linear system: the one-step residuals of the true dynamics
+    # are correlated at lag one by -A S, whatever the dynamics noise; the estimate recovers S's
+    # diagonal (in the observation frame C) to sampling error.
+    from navsds.inference.guides.slds import _noise_from_residual_lag
+
+    rng = np.random.default_rng(3)
+    b_count, t_count, d = 200, 80, 3
+    angle = 0.1
+    a = 0.97 * np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
+    bias = np.array([0.05, -0.02, 0.01])
+    noise = np.array([0.05, 0.1, 0.02])
+    x = np.zeros((b_count, t_count, d))
+    x[:, 0] = rng.normal(0, 1, (b_count, d))
+    for t in range(1, t_count):
+        x[:, t] = x[:, t - 1] @ a.T + bias + rng.normal(0, 0.1, (b_count, d))
+    x0 = x + rng.normal(0, np.sqrt(noise), x.shape)
+    q, _ = np.linalg.qr(rng.normal(size=(d, d)))  # an orthonormal observation frame
+    params = SLDSParams(
+        log_init=jnp.zeros(1), trans_logits=jnp.zeros((1, 1)), R=jnp.zeros((1, d)), r=jnp.zeros(1),
+        init_mean=jnp.zeros((1, d)), init_cov=jnp.eye(d)[None], A=jnp.asarray(a)[None], b=jnp.asarray(bias)[None],
+        Q=0.01 * jnp.eye(d)[None], C=jnp.asarray(q), d=jnp.zeros(d), obs_var=jnp.ones(d),
+    )
+    got = _noise_from_residual_lag(params, jnp.ones((b_count, t_count, 1)), jnp.asarray(x0),
+                                   jnp.ones((b_count, t_count), bool), jnp.asarray(q))
+    want = np.einsum("nd,d,nd->n", q, noise, q)
+    np.testing.assert_allclose(got, want, rtol=0.12)
+
+
+@pytest.mark.skipif(not BENCH_K10.exists(), reason="shared benchmark data absent")
+def test_initialisation_finds_the_observation_noise_when_pca_keeps_every_direction():
+    # N = D = 4: PCA leaves no residual. The true emission variance is 0.05 in every coordinate;
+    # the PCA floor alone started at 0.004, which Laplace-EM took ~40 sweeps to climb out of
+    # (ELBO -1.01 per step after 25 sweeps; with this start -0.76, ssm -0.86). The estimate is biased
+    # low, because the ARHMM's A is fitted to the noisy states (an errors-in-variables shrinkage;
+    # measured 0.0247-0.0360, 49-72 % of the truth): the start is within a factor 2.5, where EM takes
+    # over, instead of 13x too small.
+    data = np.load(BENCH_K10)
+    model = SLDS(10, 4, 4, transitions=Transitions("recurrent"))
+    state = jax.jit(SLDSGuide(model).init)(jax.random.PRNGKey(0), jnp.asarray(data["y_train"]))
+    true_var = data["emission_var"][0]
+    assert np.all(state.params.obs_var > 0.4 * true_var) and np.all(state.params.obs_var < 1.5 * true_var)
