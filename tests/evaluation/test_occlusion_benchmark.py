@@ -179,7 +179,7 @@ def test_an_interrupted_animation_keeps_the_old_file(tmp_path, monkeypatch):
 
 
 def test_a_fitted_existence_prior_comes_from_the_other_half_of_the_scenes(tmp_path, monkeypatch):
-    scenes = [_cars_only(ego=True), generate_scene(0, 0), generate_scene(1, 0), generate_scene(2, 0)]
+    scenes = [_cars_only(ego=True), generate_scene(0, 0), generate_scene(1, 0)]
     model = occlusion.default_model()
     used = {}
     score = occlusion.score_scene
@@ -191,11 +191,13 @@ def test_a_fitted_existence_prior_comes_from_the_other_half_of_the_scenes(tmp_pa
     monkeypatch.setattr(occlusion, "score_scene", recording)
     rows = run_occlusion(scenes, tmp_path, model=model, prior_exists="fit", progress=False, figure=False)
     v = {(r["scene"], r["method"], r["metric"]): r["value"] for r in rows}
-    # the scene without pedestrians is in no fold; the three scorable ones go even, odd, even
-    even, odd = occlusion.occupancy_rate(scenes[2:3], model)[0], occlusion.occupancy_rate(scenes[1::2], model)[0]
-    assert used == {scenes[1].id: even, scenes[2].id: odd, scenes[3].id: even}
+    # the scene without pedestrians is in no fold; the two scorable ones go even, odd, and each is
+    # filtered with the other's occupancy rate
+    even, odd = occlusion.occupancy_rate(scenes[2:], model)[0], occlusion.occupancy_rate(scenes[1:2], model)[0]
+    assert even != odd
+    assert used == {scenes[1].id: even, scenes[2].id: odd}
     assert v["all", "all", "prior_exists_even"] == even and v["all", "all", "prior_exists_odd"] == odd
-    assert v["all", "all", "skipped_no_pedestrians"] == 1 and v["all", "all", "scenes_scored"] == 3
+    assert v["all", "all", "skipped_no_pedestrians"] == 1 and v["all", "all", "scenes_scored"] == 2
 
 
 def test_the_occupancy_rate_counts_matched_slots_with_a_uniform_prior():
