@@ -49,6 +49,8 @@ def main() -> None:
     parser.add_argument("--vehicles", type=int, default=30)
     parser.add_argument("--slots-per-region", type=int, default=2)
     parser.add_argument("--points", type=int, default=3, help="Gauss-Hermite nodes per axis (K = points^2)")
+    parser.add_argument("--visibility-points", type=int, default=1,
+                        help="Gauss-Hermite points per axis over each component for its visible share (1: A2)")
     parser.add_argument("--steps", type=int, default=91)
     parser.add_argument("--repeats", type=int, default=200)
     parser.add_argument("--max-iters", type=int, default=50)
@@ -70,7 +72,8 @@ def main() -> None:
 
     model = SceneModel(
         PedestrianSlots(
-            dynamics=ConstantPosition(0.1), slots_per_region=args.slots_per_region, points_per_axis=args.points
+            dynamics=ConstantPosition(0.1), slots_per_region=args.slots_per_region, points_per_axis=args.points,
+            visibility_points=args.visibility_points,
         ),
         num_objects=args.vehicles,
     )

@@ -483,6 +483,8 @@ class PedestrianSlots:
         prior_exists: P(I_m = 1) at t = 0.
         points_per_axis: n, Gauss-Hermite nodes per axis of the Gaussian sum (K = n^2).
         spread: a in (0, 1], how far the components' nodes spread (1: point masses).
+        visibility_points: n', Gauss-Hermite points per axis over each component for its visible
+            fraction in the CAVI (1: the visibility at the node only, A2).
         min_var: m^2 added to each polygon piece's covariance.
         exclude_boxes: weight 0 for components centred inside an observed vehicle box.
         name: site-name prefix.
@@ -495,6 +497,7 @@ class PedestrianSlots:
     prior_exists: float = 0.5
     points_per_axis: int = 3
     spread: float = 0.9
+    visibility_points: int = 1
     min_var: float = 0.05
     exclude_boxes: bool = True
     name: str = "slots"
@@ -506,6 +509,8 @@ class PedestrianSlots:
             raise ValueError(f"PedestrianSlots.prior_exists must be in (0, 1), got {self.prior_exists}")
         if self.points_per_axis < 1:
             raise ValueError(f"PedestrianSlots.points_per_axis must be >= 1, got {self.points_per_axis}")
+        if self.visibility_points < 1:
+            raise ValueError(f"PedestrianSlots.visibility_points must be >= 1, got {self.visibility_points}")
         if not 0.0 < self.spread <= 1.0:
             raise ValueError(f"PedestrianSlots.spread must be in (0, 1], got {self.spread}")
         if not self.min_var > 0:

@@ -19,7 +19,12 @@ Approximations of the visibility indicator ``v``, the only non-conjugate part of
   evaluated at its node, ``v(H x_mk)`` (the K = n^2 Gauss-Hermite nodes of the slot's Gaussian,
   tested against the occlusion polygons with the inequalities of
   :func:`~navsds.models.visibility.points_hidden`): a K-point quadrature of ``E_Q[v]``, exact when
-  ``spread = 1`` (the components are then point masses on the nodes).
+  ``spread = 1`` (the components are then point masses on the nodes);
+- A2', with ``PedestrianSlots.visibility_points`` n' > 1 instead of A2: each component's visibility is
+  a Bernoulli latent with probability ``f_mk``, its visible share by an n'^2-point Gauss-Hermite rule
+  over the component's own Gaussian ``N(x_mk, R)``, so a component that straddles a shadow's edge is
+  seen in part; its missed-detection factor is ``log(1 - f + f e^beta)`` and Q(v | z) is tilted, still
+  closed form (A2 is the case f in {0, 1}).
 
 The ELBO below is that of the model with A1 and A2; where both are exact (spread = 1, no report
 near a shadow's edge) it is the NumPyro model's ELBO (tested against TraceEnum_ELBO and Trace_ELBO).
@@ -65,6 +70,8 @@ from navsds.models.association import (
     SlotComponents,
     SlotPrior,
     box_halfplanes,
+    chol2,
+    gauss_hermite,
     gaussian_sum,
     inv2,
     pad_halfplanes,
@@ -82,7 +89,8 @@ class StepTerms(NamedTuple):
     Attributes:
         log_exists: [M, 2] log p(I_m = 0), log p(I_m = 1).
         nodes: [M, K, D] component means x_mk. log_w: [M, K] log weights. comp_cov: [M, D, D] R_m.
-        node_visible: [M, K] float, v(H x_mk) (A2).
+        node_visible: [M, K] the visibility of component k: bool v(H x_mk) (A2), or with
+            ``visibility_points`` n > 1 float f_mk, the Gauss-Hermite average of v over the component (A2').
         node_stayed_hidden: [M, K] bool, hidden now and at the previous step (the initialisation).
         obs: [L, 2] reports y_l.
         detect: [L] float a_l: flagged and the report is visible (A1).
@@ -176,6 +184,9 @@ def step_terms(
     inside = points_inside_halfplanes(points, jnp.concatenate(regions)).reshape(3, n, -1).any(1)  # [3, P]
     hidden_now = inside[0, : m * k].reshape(m, k)
     hidden_prev = inside[1, : m * k].reshape(m, k)
+    visible = ~hidden_now
+    if slots.visibility_points > 1:
+        visible = _visible_fraction(nodes[..., :2], comp_cov[:, :2, :2], now, slots.visibility_points)
     comps = SlotComponents(nodes, slots.component_weights(log_w, inside[2, : m * k].reshape(m, k)), comp_cov)
     dtype = inputs.obs.dtype
     flag = jnp.asarray(inputs.flag, dtype)
@@ -190,7 +201,7 @@ def step_terms(
         nodes=comps.nodes,
         log_w=comps.log_w,
         comp_cov=comps.comp_cov,
-        node_visible=(~hidden_now).astype(dtype),
+        node_visible=visible,
         node_stayed_hidden=hidden_now & hidden_prev,
         obs=inputs.obs,
         detect=flag * obs_visible.astype(dtype),
@@ -202,6 +213,46 @@ def step_terms(
         constant=model.constant_log_density(inputs),
         polygons=polygons,
     )
+
+
+def _visible_fraction(nodes: jax.Array, comp_cov: jax.Array, planes: jax.Array, points_per_axis: int) -> jax.Array:
+    """[M, K] the share of each component ``N(nodes [M, K, 2], comp_cov [M, 2, 2])`` that the occlusion
+    ``planes`` [N, E, 3] leave visible, by an ``points_per_axis``^2 Gauss-Hermite rule of the component
+    itself (A2'): the visibility of a component whose nodes straddle a shadow's edge, which A2 reads
+    at its centre only. A singular ``comp_cov`` (spread = 1) puts every point on the node: A2."""
+    xi, log_w = gauss_hermite(points_per_axis)
+    chol = chol2(comp_cov + 1e-12 * jnp.eye(2, dtype=comp_cov.dtype))  # [M, 2, 2]
+    offsets = jnp.sum(chol[:, None, :, :] * jnp.asarray(xi, nodes.dtype)[None, :, None, :], -1)  # [M, J, 2]
+    points = nodes[:, :, None, :] + offsets[:, None, :, :]  # [M, K, J, 2]
+    m, k, j = points.shape[:3]
+    hidden = points_inside_halfplanes(points.reshape(-1, 2), planes).any(0).reshape(m, k, j)
+    return jnp.sum(jnp.exp(jnp.asarray(log_w, nodes.dtype)) * (~hidden), -1)
+
+
+def _log_miss_factor(visible: jax.Array, beta: jax.Array) -> jax.Array:
+    """log E[exp(v beta)] for v ~ Bernoulli(``visible``): ``log(1 - f + f e^beta)``, stable for f in
+    {0, 1} and very negative beta; exactly ``v beta`` for a bool ``visible`` (A2)."""
+    if visible.dtype == jnp.bool_:
+        return jnp.where(visible, beta, 0.0)
+    return jnp.logaddexp(jnp.log1p(-visible), jnp.log(visible) + beta)
+
+
+def _visible_given_miss(visible: jax.Array, beta: jax.Array) -> jax.Array:
+    """P(v = 1) after the tilt exp(v beta): ``f e^beta / (1 - f + f e^beta)`` (v itself for a bool
+    ``visible``, A2)."""
+    if visible.dtype == jnp.bool_:
+        return jnp.broadcast_to(visible, jnp.broadcast_shapes(visible.shape, beta.shape)).astype(beta.dtype)
+    return jnp.exp(jnp.log(visible) + beta - _log_miss_factor(visible, beta))
+
+
+def _binary_kl(q: jax.Array, p: jax.Array) -> jax.Array:
+    """KL(Bernoulli(q) || Bernoulli(p)), 0 where q = p in {0, 1}."""
+    return xlogy(q, q) - xlogy(q, p) + xlogy(1 - q, 1 - q) - xlogy(1 - q, 1 - p)
+
+
+def _miss_beta(terms: StepTerms, log_q_assoc: jax.Array) -> jax.Array:
+    """[M] beta_m = log((1 - p_d) / (1 - p_fa)) E_Q[number of unflagged slots l with c_l = m]."""
+    return terms.miss_gain * (jnp.exp(log_q_assoc).T @ terms.miss)
 
 
 def _components(terms: StepTerms, weight: jax.Array, target: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -232,15 +283,19 @@ def _mixture(comp_mean: jax.Array, comp_cov: jax.Array, q: jax.Array) -> tuple[j
     return mean, cov
 
 
-def _posterior(terms: StepTerms, comps: tuple[jax.Array, jax.Array, jax.Array], log_q_comp: jax.Array) -> SlotPosterior:
+def _posterior(
+    terms: StepTerms, comps: tuple[jax.Array, jax.Array, jax.Array], log_q_comp: jax.Array, beta: jax.Array
+) -> SlotPosterior:
     q = jnp.exp(log_q_comp)
     mean, cov = _mixture(comps[0], comps[1], q)
-    return SlotPosterior(*comps, mean, cov, jnp.sum(q * terms.node_visible, axis=1))
+    visible = jnp.sum(q * _visible_given_miss(terms.node_visible, beta[:, None]), axis=1)
+    return SlotPosterior(*comps, mean, cov, visible)
 
 
 def posterior(terms: StepTerms, state: SlotsQState) -> SlotPosterior:
     """Q(s_m | I_m = 1) of ``state``: every component's Kalman update and the mixture's moments."""
-    return _posterior(terms, _components(terms, state.weight, state.target), state.log_q_comp)
+    beta = _miss_beta(terms, state.log_q_assoc)
+    return _posterior(terms, _components(terms, state.weight, state.target), state.log_q_comp, beta)
 
 
 def expected_gain(terms: StepTerms, post: SlotPosterior) -> jax.Array:
@@ -272,9 +327,9 @@ def block_update(
     target = (ra.T @ terms.obs) / jnp.maximum(weight, 1e-30)[:, None]
     resid = jnp.sum(ra * jnp.sum((terms.obs[:, None, :] - target[None]) ** 2, -1), 0)
     alpha = ra.T @ terms.detect_gain - resid / (2 * terms.obs_var)  # [M]
-    beta = terms.miss_gain * (r.T @ terms.miss)  # [M]
+    beta = _miss_beta(terms, log_q_assoc)  # [M]
     comps = _components(terms, weight, target)
-    log_z = terms.log_w + terms.node_visible * beta[:, None] + alpha[:, None] + comps[2]  # [M, K]
+    log_z = terms.log_w + _log_miss_factor(terms.node_visible, beta[:, None]) + alpha[:, None] + comps[2]  # [M, K]
     log_z1 = jax.nn.logsumexp(log_z, axis=1)
     log_q_comp = log_z - log_z1[:, None]
     logit = terms.log_exists[:, 1] - terms.log_exists[:, 0] + log_z1
@@ -282,7 +337,7 @@ def block_update(
     assoc_elbo = -jnp.sum(xlogy(r, r)) - jnp.sum(r) * np.log(m) + jnp.sum(terms.baseline)
     value = jnp.sum(slot_elbo) + assoc_elbo + terms.constant
     new = SlotsQState(logit, log_q_comp, weight, target, log_q_assoc)
-    return new, value, _posterior(terms, comps, log_q_comp)
+    return new, value, _posterior(terms, comps, log_q_comp, beta)
 
 
 def sweep(
@@ -303,6 +358,11 @@ def elbo(terms: StepTerms, state: SlotsQState) -> jax.Array:
     trace = jnp.trace(post.comp_cov[:, :2, :2], axis1=-2, axis2=-1)
     kl_s = -state.weight[:, None] * (sq + trace[:, None]) / (2 * terms.obs_var) - post.log_norm
     kl_z = jnp.sum(jnp.where(q > 0, q * (state.log_q_comp - terms.log_w), 0.0), 1)
+    # A2': within component k, v is a Bernoulli(f_mk) latent with the tilted Q(v) (0 under A2)
+    beta = _miss_beta(terms, state.log_q_assoc)
+    if terms.node_visible.dtype != jnp.bool_:
+        kl_v = _binary_kl(_visible_given_miss(terms.node_visible, beta[:, None]), terms.node_visible)
+        kl_z = kl_z + jnp.sum(q * kl_v, 1)
     slot = (1 - rho) * (terms.log_exists[:, 0] - log_rho[..., 0]) + rho * (terms.log_exists[:, 1] - log_rho[..., 1])
     slot = slot - rho * (kl_z + jnp.sum(q * kl_s, 1))
     r = jnp.exp(state.log_q_assoc)
@@ -353,7 +413,7 @@ def initial_association(terms: StepTerms, state: SlotsQState) -> jax.Array:
     ``log E_Q[N]`` (the gate) does not."""
     var = terms.obs_var
     eye = jnp.eye(2, dtype=terms.obs.dtype)
-    miss = jax.nn.logsumexp(state.log_q_comp + terms.node_visible * terms.miss_gain, axis=-1)  # [M]
+    miss = jax.nn.logsumexp(state.log_q_comp + _log_miss_factor(terms.node_visible, terms.miss_gain), axis=-1)  # [M]
     log_pair = _log_pair(state.logit_exists)
     miss_logits = jnp.logaddexp(log_pair[:, 0], log_pair[:, 1] + miss)
     logits = jnp.where(terms.miss[:, None] > 0, miss_logits[None], 0.0)  # flagged rows: filled below

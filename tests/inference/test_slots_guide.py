@@ -59,13 +59,24 @@ def brute_force(model, inputs, prior):
                         cov = np.kron(np.ones((len(hits), len(hits))), r[j]) + pda.obs_std**2 * np.eye(2 * len(hits))
                         lp += multivariate_normal.logpdf(y[hits].ravel(), np.tile(nodes[j, z[j]], len(hits)), cov)
                         lp += len(hits) * np.log(pda.p_detect)
+                misses = np.zeros(m, int)  # unflagged slots explained by each existing pedestrian
                 for i in range(n_obs):
                     j = c[i]
                     if flag[i] and not (det[i] and exists[j]):
                         lp += false[i]
                     elif not flag[i]:
-                        seen = exists[j] and t.node_visible[j, z[j]] > 0
-                        lp += np.log(1 - (pda.p_detect if seen else pda.p_false)) + pad[i]
+                        lp += pad[i]
+                        if exists[j]:
+                            misses[j] += 1
+                        else:
+                            lp += np.log1p(-pda.p_false)
+                for j in range(m):
+                    # the pedestrian is seen with probability f (its component's visible share, A2 /
+                    # A2'), the same for every report it leaves missed
+                    f = float(t.node_visible[j, z[j]])
+                    seen = np.log1p(-pda.p_detect) * misses[j] + (np.log(f) if f > 0 else -np.inf)
+                    unseen = np.log1p(-pda.p_false) * misses[j] + (np.log1p(-f) if f < 1 else -np.inf)
+                    lp += np.logaddexp(seen, unseen)
                 configs.append((exists, z, c))
                 values.append(lp)
     values = np.array(values)
@@ -114,6 +125,17 @@ def test_one_slot_cavi_is_the_exact_posterior(flag, obs, dynamics):
     assert sol.posterior.mean.shape == (1, d) and np.all(np.linalg.eigvalsh(np.asarray(sol.posterior.cov)) > 0)
 
 
+@pytest.mark.parametrize("flag", [[0, 0], [1, 0]])
+def test_a_component_straddling_a_shadow_edge_is_seen_by_its_share(flag):
+    # visibility_points = 3: each component's visible share f is a 3 x 3 rule over the component, so
+    # f is fractional where it straddles the shadow's edge; with one slot the structured family still
+    # holds the exact posterior of that model (enumeration over v as well as I, z and c)
+    model, inputs, prior = tiny_case(1, flag, [[6.3, -3.4], [0.0, 0.0]], spread=0.5, visibility_points=3)
+    f = np.asarray(_terms(model, inputs, prior).node_visible)
+    assert np.any((f > 0.01) & (f < 0.99))  # the case has straddling components
+    _check_exact((model, inputs, prior), atol=1e-9)
+
+
 def test_unambiguous_associations_reach_the_exact_posterior():
     # two reports, each close to one slot only, and false alarms rare: the exact posterior is the
     # CAVI fixed point (with p_false = 0.05 the "false alarm + other slot" reading keeps ~1e-4 of the
@@ -124,9 +146,11 @@ def test_unambiguous_associations_reach_the_exact_posterior():
     np.testing.assert_allclose(np.exp(sol.state.log_q_assoc), np.eye(2), atol=1e-8)
 
 
-def test_ambiguous_associations_give_a_lower_bound_that_never_decreases():
+@pytest.mark.parametrize("visibility_points", [1, 3])
+def test_ambiguous_associations_give_a_lower_bound_that_never_decreases(visibility_points):
     # one report between two slots and an unflagged slot: mean field over c is not exact
-    model, inputs, prior = tiny_case(2, [1, 0], [[3.0, -1.0], [0.0, 0.0]], spread=0.7)
+    model, inputs, prior = tiny_case(2, [1, 0], [[3.0, -1.0], [0.0, 0.0]], spread=0.7,
+                                     visibility_points=visibility_points)
     log_ev, _, _, p_assoc = brute_force(model, inputs, prior)
     assert 0.05 < p_assoc[0, 0] < 0.95
     guide = SlotsGuide(model)

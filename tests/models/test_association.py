@@ -43,7 +43,8 @@ SLOT_MEANS = ((6.0, -4.5), (0.0, 3.0), (12.0, -7.5))
 SLOT_COVS = (((2.0, 0.3), (0.3, 1.0)), ((1.0, 0.0), (0.0, 0.5)), ((1.5, -0.2), (-0.2, 0.8)))
 
 
-def tiny_case(num_slots, flag, obs, spread=1.0, points_per_axis=2, dynamics=None, obs_std=0.4, p_false=0.05):
+def tiny_case(num_slots, flag, obs, spread=1.0, points_per_axis=2, dynamics=None, obs_std=0.4, p_false=0.05,
+              visibility_points=1):
     """One step, one occluding box, ``num_slots`` slots with the priors above (the prior is given, not
     fitted, so each case controls where the slots are), observation slots ``flag`` / ``obs``."""
     pda = PDA(num_obs_slots=len(flag), obs_std=obs_std, p_detect=0.9, p_false=p_false, clutter_std=10.0)
@@ -54,6 +55,7 @@ def tiny_case(num_slots, flag, obs, spread=1.0, points_per_axis=2, dynamics=None
         points_per_axis=points_per_axis,
         spread=spread,
         prior_exists=0.4,
+        visibility_points=visibility_points,
     )
     model = SceneModel(slots, num_objects=1, ego_std=0.5, object_std=0.2)
     ego = jnp.asarray(EGO)
@@ -286,6 +288,8 @@ def test_bad_parameters_fail_with_the_name():
         PDA(p_detect=0.1, p_false=0.2)
     with pytest.raises(ValueError, match="spread"):
         PedestrianSlots(spread=0.0)
+    with pytest.raises(ValueError, match="visibility_points"):
+        PedestrianSlots(visibility_points=0)
     with pytest.raises(ValueError, match="std"):
         ConstantPosition(std=0.0)
     with pytest.raises(ValueError, match="num_obs_slots"):
