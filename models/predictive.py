@@ -29,3 +29,38 @@ def mixture_log_prob(mixture: TrajectoryMixture, positions: jax.Array) -> jax.Ar
     comp = dist.MultivariateNormal(mixture.means, covariance_matrix=mixture.covariances)
     log_comp = comp.log_prob(positions[..., None, :])  # [..., H, K]
     return jax.nn.logsumexp(log_comp + jnp.log(mixture.weights), axis=-1)
+
+
+def mixture_mode(mixture: TrajectoryMixture, iterations: int = 30) -> jax.Array:
+    """[..., H, 2] the mode of each step's mixture: its highest-density point (metres).
+
+    Mean-shift from every component's mean (the fixed point ``x = (sum_k r_k P_k)^-1 sum_k r_k P_k mu_k``
+    with ``r_k`` the responsibilities at x and ``P_k`` the precisions, whose fixed points are the
+    stationary points of the density), ``iterations`` steps, then the highest density among the end
+    points and the starting means, so the answer is never less likely than the best component mean.
+    A single Gaussian's mode is its mean. Closed-form 2 x 2 inverses: batches of tiny matrices."""
+    w, mu, cov = mixture.weights, mixture.means, mixture.covariances
+    det = cov[..., 0, 0] * cov[..., 1, 1] - cov[..., 0, 1] * cov[..., 1, 0]  # [..., H, K]
+    prec = jnp.stack([jnp.stack([cov[..., 1, 1], -cov[..., 0, 1]], -1),
+                      jnp.stack([-cov[..., 1, 0], cov[..., 0, 0]], -1)], -2) / det[..., None, None]
+    log_w = jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)) - 0.5 * jnp.log(det), -jnp.inf)
+    prec_mu = jnp.einsum("...kde,...ke->...kd", prec, mu)
+
+    def log_terms(x: jax.Array) -> jax.Array:  # x [..., H, S, 2] -> [..., H, S, K] (up to a constant)
+        d = x[..., :, None, :] - mu[..., None, :, :]
+        quad = jnp.einsum("...skd,...kde,...ske->...sk", d, prec, d)
+        return log_w[..., None, :] - 0.5 * quad
+
+    def shift(_: int, x: jax.Array) -> jax.Array:
+        r = jax.nn.softmax(log_terms(x), axis=-1)  # [..., H, S, K]
+        a = jnp.einsum("...sk,...kde->...sde", r, prec)
+        b = jnp.einsum("...sk,...kd->...sd", r, prec_mu)
+        a_det = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
+        return jnp.stack([a[..., 1, 1] * b[..., 0] - a[..., 0, 1] * b[..., 1],
+                          a[..., 0, 0] * b[..., 1] - a[..., 1, 0] * b[..., 0]], -1) / a_det[..., None]
+
+    ends = jax.lax.fori_loop(0, iterations, shift, mu)
+    candidates = jnp.concatenate([ends, mu], axis=-2)  # [..., H, 2K, 2]
+    density = jax.nn.logsumexp(log_terms(candidates), axis=-1)  # [..., H, 2K]
+    best = jnp.argmax(density, axis=-1)
+    return jnp.take_along_axis(candidates, best[..., None, None], axis=-2)[..., 0, :]
