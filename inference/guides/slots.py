@@ -26,7 +26,7 @@ Approximations of the visibility indicator ``v``, the only non-conjugate part of
   seen in part; its missed-detection factor is ``log(1 - f + f e^beta)`` and Q(v | z) is tilted, still
   closed form (A2 is the case f in {0, 1}).
 
-The ELBO below is that of the model with A1 and A2; where both are exact (spread = 1, no report
+The ELBO below is that of the model with A1 and A2 (or A2'); where both are exact (spread = 1, no report
 near a shadow's edge) it is the NumPyro model's ELBO (tested against TraceEnum_ELBO and Trace_ELBO).
 
 With these two, every coordinate update is closed form and exact:
