@@ -68,11 +68,14 @@ class Prediction(NamedTuple):
         mixture: per-step mixtures over steps ``first_step .. first_step + H - 1`` ([A, H, K, ...]).
         first_step: the first predicted step (the context length C).
         samples: [A, S, H, 2] sampled future positions (sample-based predictors), else None.
+        step_mixtures: True when each step's mixture is fitted on its own (a summary of samples), so no
+            component is a trajectory; False when component k is one trajectory at every step.
     """
 
     mixture: TrajectoryMixture
     first_step: int
     samples: jax.Array | None = None
+    step_mixtures: bool = False
 
 
 def _check_context(context: int, steps: int) -> None:
@@ -291,7 +294,7 @@ class SLDSPredictor:
         full = jnp.pad(positions, ((0, 0), (0, 0), (lead, 0), (0, 0)), mode="edge")
         mixture = summarise_samples(full, k_sum, num_components=self.summary_components, num_iters=self.summary_iters)
         mixture = TrajectoryMixture(*(v[:, lead:] for v in mixture))
-        return Prediction(mixture, context, positions)
+        return Prediction(mixture, context, positions, step_mixtures=True)
 
 
 @dataclass(frozen=True)
@@ -338,10 +341,17 @@ class ConstantVelocityPredictor:
 
 
 def most_likely(prediction: Prediction) -> jax.Array:
-    """[A, H, 2] the single most likely future: at every step the mode of that step's predictive
-    mixture (:func:`~navsds.models.predictive.mixture_mode`), the same definition for every model.
+    """[A, H, 2] the single most likely future.
 
-    Not the heaviest component's mean: for the rSLDS's per-step summaries of 300 samples that is a
-    noisy mode (a narrow, heavy component can sit off the peak), and measured on ETH/UCY it is the
-    worse single prediction (hotel ADE 0.372 against 0.341 for the mode, zara1 0.505 against 0.463)."""
-    return mixture_mode(prediction.mixture)
+    - A trajectory mixture (component k is one path): the heaviest component's path, the mean of the
+      most likely mode, as Trajectron++'s "most likely" takes its most likely latent's mean. Each
+      step's density mode instead can jump to a narrow, light component: measured on ETH/UCY, the
+      cGMM's single ADE went from 0.981 to 1.387 (eth) and 0.384 to 1.042 (hotel) that way.
+    - Per-step mixtures (``step_mixtures``, the rSLDS's summaries of sampled futures): no component
+      spans the steps, so each step's mode (:func:`~navsds.models.predictive.mixture_mode`). The
+      heaviest component's mean is a noisy mode there (measured on ETH/UCY: hotel ADE 0.372 against
+      0.342 for the mode, eth 0.940 against 0.915)."""
+    if prediction.step_mixtures:
+        return mixture_mode(prediction.mixture)
+    best = jnp.argmax(prediction.mixture.weights, axis=-1)  # [A, H]
+    return jnp.take_along_axis(prediction.mixture.means, best[..., None, None], axis=-2)[..., 0, :]

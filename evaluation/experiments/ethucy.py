@@ -10,7 +10,7 @@ Models: ``CV`` constant velocity (:class:`~navsds.evaluation.predictors.Constant
 ``GMM`` over the 12 future positions, ``cGMM`` conditioned on the observed track (speed, and the
 positions 7 and 4 steps back, in the window's frame), ``rSLDS`` over (x, y, vx, vy) conditioned on the
 8 observed steps. Modes: ``single`` scores the most likely future
-(:func:`~navsds.evaluation.predictors.most_likely`: each step's mixture mode), ``best20`` the best of 20 sampled futures
+(:func:`~navsds.evaluation.predictors.most_likely`), ``best20`` the best of 20 sampled futures
 (minADE_20 / minFDE_20); NLL and 90 % coverage are of the predictive mixture, the same in both modes.
 Scores per scene and their plain average over the five scenes (``avg``), as the literature reports.
 """

@@ -437,4 +437,4 @@ def subset_prediction(prediction: Prediction, index: slice | np.ndarray) -> Pred
     """The prediction of a subset of agents."""
     mix = TrajectoryMixture(*(v[index] for v in prediction.mixture))
     samples = None if prediction.samples is None else prediction.samples[index]
-    return Prediction(mix, prediction.first_step, samples)
+    return Prediction(mix, prediction.first_step, samples, prediction.step_mixtures)
