@@ -69,11 +69,11 @@ import numpyro.distributions as dist
 
 from navsds.datasets.types import Scene
 from navsds.evaluation.compare import ModelSpec, register_model
-from navsds.evaluation.experiments.occlusion import GATE
+from navsds.evaluation.experiments.occlusion import slot_labels
 from navsds.inference.guides.slots import SlotsGuide, SlotsQState, posterior
 from navsds.inference.slot_filter import SlotBelief, SlotFilter
 from navsds.models.association import PDA, PedestrianSlots, SlotPrior
-from navsds.models.scene import SceneInputs, SceneModel, SceneTruth, StepInputs, scene_inputs
+from navsds.models.scene import SceneInputs, SceneModel, StepInputs
 from navsds.models.visibility import points_hidden
 
 #: The comparison's default scene model: the 2 closest objects, one slot per occlusion region (M = L = 2).
@@ -278,33 +278,6 @@ register_model("slots", slots_spec)
 # From scenes
 
 
-def occupied_slots(scene: Scene, truth: SceneTruth, prior: SlotPrior) -> tuple[np.ndarray, np.ndarray]:
-    """The occlusion benchmark's slot labels (:mod:`navsds.evaluation.experiments.occlusion`): the
-    targets (pedestrians valid and unseen at step 0) matched greedily, closest pair first, to valid
-    slots by the squared Mahalanobis distance of their step-0 position under the slot's t = 0 prior,
-    gated at ``GATE``. Returns (occupied [M] bool, slot_of [P] int, -1 for an unslotted target or a
-    non-target)."""
-    ped = np.asarray(truth.pedestrian_index)
-    m = prior.logit_exists.shape[0]
-    valid = np.asarray(prior.logit_exists) > -1e29
-    occupied, slot_of = np.zeros(m, bool), np.full(len(ped), -1)
-    if not len(ped):
-        return occupied, slot_of
-    target = np.asarray(truth.new) & scene.tracks.valid[ped, 0]
-    x0 = scene.tracks.positions[ped, 0]  # [P, 2]
-    mean, cov = np.asarray(prior.mean)[:, :2], np.asarray(prior.cov)[:, :2, :2]
-    d = x0[:, None] - mean[None]  # [P, M, 2]
-    d2 = np.einsum("pmi,mij,pmj->pm", d, np.linalg.inv(cov), d)
-    d2 = np.where(target[:, None] & valid[None], d2, np.inf)
-    for flat in np.argsort(d2, axis=None):
-        i, j = np.unravel_index(flat, d2.shape)
-        if not d2[i, j] <= GATE:
-            break
-        if slot_of[i] < 0 and not occupied[j]:
-            slot_of[i], occupied[j] = j, True
-    return occupied, slot_of
-
-
 @functools.lru_cache(maxsize=4)
 def _filtered(model: SceneModel):
     """The jitted CAVI filter of ``model`` over a scene, ``SceneInputs -> SlotPrior`` [T, ...]: the
@@ -351,7 +324,7 @@ def comparison_data(
     """``(train, test, options)`` of ``navsds compare --model slots``: one step with hidden-pedestrian
     evidence, from the first scene (in order) that has one.
 
-    The step: a target pedestrian (unseen at step 0) that a slot covers (:func:`occupied_slots`) is
+    The step: a target pedestrian (unseen at step 0) that a slot covers (:func:`.slot_labels`) is
     reported by the sensor for the first time at step r (its reveal: the region is partly in view
     and the report comes in); the step is ``r - steps_before_reveal`` (>= 1; e.g. 1: the step before,
     negative evidence only), its prior the CAVI filter's prediction from the steps before
@@ -379,8 +352,8 @@ def comparison_data(
     for scene in scenes:
         if scene.tracks.ego_index is None:
             continue
-        inputs, truth = scene_inputs(scene, model)
-        occupied, slot_of = occupied_slots(scene, truth, model.initial_prior(inputs.step(0)))
+        labels = slot_labels(scene, model)
+        inputs, truth, occupied, slot_of = labels.inputs, labels.truth, labels.occupied, labels.slot_of
         reveal = truth.reveal_steps()  # scene agent -> first report step
         ped = np.asarray(truth.pedestrian_index)
         candidates = sorted(
@@ -410,7 +383,6 @@ __all__ = [
     "comparison_model",
     "existence_log_joint",
     "existence_probabilities",
-    "occupied_slots",
     "position_log_prior",
     "slots_spec",
     "step_prior",

@@ -39,10 +39,10 @@ def mixture_mode(mixture: TrajectoryMixture, iterations: int = 30) -> jax.Array:
     stationary points of the density), ``iterations`` steps, then the highest density among the end
     points and the starting means, so the answer is never less likely than the best component mean.
     A single Gaussian's mode is its mean. Closed-form 2 x 2 inverses: batches of tiny matrices."""
+    from navsds.models.association import inv2
+
     w, mu, cov = mixture.weights, mixture.means, mixture.covariances
-    det = cov[..., 0, 0] * cov[..., 1, 1] - cov[..., 0, 1] * cov[..., 1, 0]  # [..., H, K]
-    prec = jnp.stack([jnp.stack([cov[..., 1, 1], -cov[..., 0, 1]], -1),
-                      jnp.stack([-cov[..., 1, 0], cov[..., 0, 0]], -1)], -2) / det[..., None, None]
+    prec, det = inv2(cov)  # [..., H, K, 2, 2], [..., H, K]
     log_w = jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)) - 0.5 * jnp.log(det), -jnp.inf)
     prec_mu = jnp.einsum("...kde,...ke->...kd", prec, mu)
 
@@ -53,11 +53,8 @@ def mixture_mode(mixture: TrajectoryMixture, iterations: int = 30) -> jax.Array:
 
     def shift(_: int, x: jax.Array) -> jax.Array:
         r = jax.nn.softmax(log_terms(x), axis=-1)  # [..., H, S, K]
-        a = jnp.einsum("...sk,...kde->...sde", r, prec)
-        b = jnp.einsum("...sk,...kd->...sd", r, prec_mu)
-        a_det = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
-        return jnp.stack([a[..., 1, 1] * b[..., 0] - a[..., 0, 1] * b[..., 1],
-                          a[..., 0, 0] * b[..., 1] - a[..., 1, 0] * b[..., 0]], -1) / a_det[..., None]
+        a_inv, _ = inv2(jnp.einsum("...sk,...kde->...sde", r, prec))
+        return jnp.einsum("...sde,...se->...sd", a_inv, jnp.einsum("...sk,...kd->...sd", r, prec_mu))
 
     ends = jax.lax.fori_loop(0, iterations, shift, mu)
     candidates = jnp.concatenate([ends, mu], axis=-2)  # [..., H, 2K, 2]

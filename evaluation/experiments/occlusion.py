@@ -230,6 +230,7 @@ class SlotLabels(NamedTuple):
 
     Attributes:
         inputs, truth: :func:`~navsds.models.scene.scene_inputs` of the scene.
+        prior: the slots' t = 0 prior (:meth:`~navsds.models.scene.SceneModel.initial_prior`).
         valid: [M] bool, the slot has a region at t = 0.
         occupied: [M] bool, a target is matched to the slot (``y_m = 1``).
         slot_of: [P] int, the slot matched to each of ``truth.pedestrian_index``'s pedestrians, -1 none.
@@ -238,6 +239,7 @@ class SlotLabels(NamedTuple):
 
     inputs: Any
     truth: Any
+    prior: Any
     valid: np.ndarray
     occupied: np.ndarray
     slot_of: np.ndarray
@@ -264,7 +266,7 @@ def slot_labels(scene: Scene, model: SceneModel) -> SlotLabels:
             break
         if slot_of[i] < 0 and not occupied[m]:
             slot_of[i], occupied[m] = m, True
-    return SlotLabels(inputs, truth, valid, occupied, slot_of, target)
+    return SlotLabels(inputs, truth, prior, valid, occupied, slot_of, target)
 
 
 def occupancy_rate(scenes: Iterable[Scene], model: SceneModel) -> tuple[float, int, int]:
@@ -310,7 +312,7 @@ def score_scene(
         labels.inputs, labels.truth, labels.valid, labels.occupied, labels.slot_of, labels.target)
     out = jax.tree_util.tree_map(np.asarray, _runner(model)(inputs))
     t_count = out.p_exists.shape[0]
-    prior = model.initial_prior(inputs.step(0))
+    prior = labels.prior
     p0 = np.asarray(prior.p_exists)
     mean0, cov0 = np.asarray(prior.mean)[:, :2], np.asarray(prior.cov)[:, :2, :2]
 
