@@ -44,6 +44,8 @@ import sys
 import time
 import warnings
 
+from cpu_threads import limit_threads
+
 
 def parse_args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -78,13 +80,7 @@ def parse_args() -> argparse.Namespace:
 
 
 ARGS = parse_args()
-if ARGS.threads:  # before numpy / jax load their thread pools
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = str(ARGS.threads)
-    if ARGS.threads == 1:
-        os.environ["XLA_FLAGS"] = (
-            os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-        ).strip()
+CPUS = limit_threads(ARGS.threads)  # before numpy / jax load their thread pools
 import jax  # noqa: E402  (x64 must be set before any array exists)
 
 jax.config.update("jax_enable_x64", not ARGS.float32)
@@ -197,7 +193,7 @@ def summarise_cases(args: argparse.Namespace, cases: list[str]) -> None:
         "iterations": args.iters,
         "chunk_agents": chunk,
         "dtype": jnp.dtype(dtype).name,
-        "threads": args.threads or "default",
+        "threads": args.threads or "default", "cpus": CPUS,
         "load_avg": round(os.getloadavg()[0], 1),
         "compile_s": round(compile_s, 3),
         "navsds_s": round(navsds_s, 4),
@@ -245,7 +241,7 @@ def evaluate_case(args: argparse.Namespace, mix: TrajectoryMixture, truth: jax.A
         "K": k,
         "draws": args.draws,
         "dtype": jnp.dtype(truth.dtype).name,
-        "threads": args.threads or "default",
+        "threads": args.threads or "default", "cpus": CPUS,
         "load_avg": round(os.getloadavg()[0], 1),
         "compile_s": round(first_s - statistics.median(times), 3),
         "navsds_s": round(statistics.median(times), 4),
@@ -298,7 +294,7 @@ def table1_case(args: argparse.Namespace) -> dict:
         "rslds_states": config.num_states,
         "samples": config.num_samples,
         "dtype": "float64",
-        "threads": args.threads or "default",
+        "threads": args.threads or "default", "cpus": CPUS,
         "load_avg": round(os.getloadavg()[0], 1),
         "read_s": round(read_s, 2),
         "navsds_s": round(total_s, 1),

@@ -30,6 +30,8 @@ import sys
 import time
 import warnings
 
+from cpu_threads import limit_threads
+
 
 def parse_args() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -49,12 +51,7 @@ def parse_args() -> argparse.Namespace:
 
 
 ARGS = parse_args()
-if ARGS.threads:  # before numpy / jax load their thread pools
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ[var] = str(ARGS.threads)
-    if ARGS.threads == 1:
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false"
-                                   " intra_op_parallelism_threads=1").strip()
+CPUS = limit_threads(ARGS.threads)  # before numpy / jax load their thread pools
 import jax  # noqa: E402  (x64 must be set before any array exists)
 
 jax.config.update("jax_enable_x64", not ARGS.float32)
@@ -204,7 +201,7 @@ def main(args: argparse.Namespace) -> None:
         print(json.dumps({
             "bench": "mixtures", "case": case, "data": source, "n_train": len(train64), "n_test": len(test64),
             "dim": train64.shape[1], "K": args.components, "iterations": args.iters,
-            "dtype": jnp.dtype(dtype).name, "threads": args.threads or "default",
+            "dtype": jnp.dtype(dtype).name, "threads": args.threads or "default", "cpus": CPUS,
             "load_avg": round(os.getloadavg()[0], 1), **row,
             "init": "same k-means labels (sklearn: its M-step on them; its timed fit excludes the init)",
         }), flush=True)

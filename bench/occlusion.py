@@ -22,6 +22,7 @@ import statistics
 import time
 
 import numpy as np
+from cpu_threads import limit_threads
 
 
 def _scene(vehicles: int, steps: int, seed: int):
@@ -58,10 +59,7 @@ def main() -> None:
     parser.add_argument("--x64", action="store_true", help="double precision (default: JAX's float32)")
     parser.add_argument("--threads", type=int, default=1, help="XLA CPU threads (0: XLA's default)")
     args = parser.parse_args()
-    if args.threads > 0:
-        os.environ["XLA_FLAGS"] = (
-            os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-        )
+    cpus = limit_threads(args.threads)
     import jax
     import jax.numpy as jnp
 
@@ -126,6 +124,8 @@ def main() -> None:
         "steps": args.steps,
         "dtype": str(np.dtype(dtype)),
         "device": jax.devices()[0].platform,
+        "threads": args.threads,
+        "cpus": cpus,
         "unit": "frame",
         "baseline": None,
         "baseline_s": None,

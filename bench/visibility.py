@@ -26,10 +26,11 @@ the cost of a call that was not preempted.
   use, so the speedups quoted against it were flattered by that much (``speedup_vs_loop``).
 
 ``--x64`` runs JAX in float64 (default: JAX's float32, what a user gets unless they enable x64).
-``--threads 1`` (default) keeps XLA single-threaded, like shapely (measured with ``--threads 0`` on the
-shared 2-core machine: no faster, and noisier). Agreement with shapely is exact in float64 on these frames; in
-float32 a point within float32 rounding of an edge (a few micrometres at 60 m) may come out the other
-way, which ``disagreements`` counts.
+``--threads 1`` (default) keeps XLA on one thread and the process on one core, like shapely
+(:func:`cpu_threads.limit_threads`; before 2026-12-17 only the flags were set, and XLA still split its
+largest loops over both cores of the 2-core machine: runs before then had that help, 5-10 % batched).
+Agreement with shapely is exact in float64 on these frames; in float32 a point within float32 rounding
+of an edge (a few micrometres at 60 m) may come out the other way, which ``disagreements`` counts.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ import time
 
 import numpy as np
 import shapely
+from cpu_threads import limit_threads
 
 
 def _frames(rng, n_frames, n_boxes, n_points):
@@ -110,10 +112,7 @@ def main() -> None:
     parser.add_argument("--x64", action="store_true", help="JAX in double precision (default: JAX's float32)")
     parser.add_argument("--threads", type=int, default=1, help="XLA CPU threads (0: XLA's default)")
     args = parser.parse_args()
-    if args.threads > 0:
-        os.environ["XLA_FLAGS"] = (
-            os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-        )
+    cpus = limit_threads(args.threads)
     import jax
     import jax.numpy as jnp
 
@@ -176,7 +175,8 @@ def main() -> None:
 
     common = {
         "bench": "visibility", "vehicles": args.vehicles, "points": args.points, "frames": n,
-        "dtype": str(np.dtype(dtype)), "device": jax.devices()[0].platform, "threads": args.threads, "unit": "frame",
+        "dtype": str(np.dtype(dtype)), "device": jax.devices()[0].platform, "threads": args.threads,
+        "cpus": cpus, "unit": "frame",
         "baseline": "shapely (vectorised build + STRtree within)", "baseline_s": med["shapely"],
         "baseline_min_s": fastest["shapely"], "baseline_best_call_s": best_call["shapely"],
         "baseline_loop_s": med["shapely_loop"],

@@ -130,13 +130,12 @@ class Polygons(NamedTuple):
 
     Attributes:
         vertices: [..., K, 5, 2] metres. Edge i runs from vertex i to vertex i + 1 (mod 5); when the
-            ego sees a single face of the box the second vertex is repeated (a zero-length edge).
-        edge_valid: [..., K, 5] bool, False on the zero-length edge.
+            ego sees a single face of the box the second vertex is that face's midpoint (a straight
+            angle), so that every polygon has five proper edges and no edge needs a mask.
         valid: [..., K] bool: the box is a real occluder (positive extent, ego outside it, caller's mask).
     """
 
     vertices: jax.Array
-    edge_valid: jax.Array
     valid: jax.Array
 
 
@@ -155,6 +154,10 @@ def _polygon(ego: jax.Array, box: jax.Array, reach: float) -> tuple[jax.Array, j
     half_l, half_w = 0.5 * box[3], 0.5 * box[4]
     dx, dy = ego[0] - box[0], ego[1] - box[1]
     ex, ey = c * dx + s * dy, c * dy - s * dx  # the ego in the box frame, metres
+    # The barriers keep what every vertex shares computed once: without them XLA's CPU backend fuses
+    # each output coordinate on its own and re-derives the rotation and the tangents inside every
+    # fusion (measured: 2.2 -> 1.0-1.2 us per 50-box frame, 6.4 -> 5.3 us per frame with the test).
+    c, s, ex, ey = jax.lax.optimization_barrier((c, s, ex, ey))
     # On a face's line (|e_x| = l/2, say) the sight line through that face's corners grazes the face: the
     # farther corner is the tangent one, as beyond the corner, and as the convex hull of the shapely
     # construction has it (it drops the nearer, collinear corner). Hence >= here, > in `ok`.
@@ -174,9 +177,10 @@ def _polygon(ego: jax.Array, box: jax.Array, reach: float) -> tuple[jax.Array, j
     lx, ly = jnp.where(swap, pbx, pax), jnp.where(swap, pby, pay)
     rx, ry = jnp.where(swap, pax, pbx), jnp.where(swap, pay, pby)
     # Counter-clockwise from L to R along the faces the ego sees: through the corner it faces, if any;
-    # otherwise R is repeated (a zero-length edge).
-    mx = jnp.where(at_corner, sx * half_l - ex, rx)
-    my = jnp.where(at_corner, sy * half_w - ey, ry)
+    # otherwise the face's midpoint, on the edge L-R itself.
+    mx = jnp.where(at_corner, sx * half_l - ex, 0.5 * (lx + rx))
+    my = jnp.where(at_corner, sy * half_w - ey, 0.5 * (ly + ry))
+    lx, ly, mx, my, rx, ry = jax.lax.optimization_barrier((lx, ly, mx, my, rx, ry))
 
     # x and y apart, not [2]-vectors: with vectors (and jnp.linalg.norm, a reduction) a batch of frames
     # measured about 25 % slower
@@ -190,20 +194,19 @@ def _polygon(ego: jax.Array, box: jax.Array, reach: float) -> tuple[jax.Array, j
 
     relative = jnp.stack([jnp.stack(v) for v in (world(lx, ly), world(mx, my), world(rx, ry), far(rx, ry),
                                                  far(lx, ly))])
-    edge_valid = jnp.array([True, False, True, True, True]) | at_corner
     # The box must have an area and the ego must be outside it, or there is no shadow to speak of.
     ok = (box[3] > 0) & (box[4] > 0) & ((jnp.abs(ex) > half_l) | (jnp.abs(ey) > half_w))
-    return relative + ego, edge_valid, ok
+    return relative + ego, ok
 
 
 def occlusion_polygons(ego: jax.Array, boxes: jax.Array, valid: jax.Array | None = None,
                        reach: float = 20.0) -> Polygons:
     """The occlusion polygon of every box [K, 5] seen from ``ego`` [2] (metres); ``valid`` [K] bool
     masks boxes out (padding, the target itself). Vmap over a leading time axis for sequences."""
-    vertices, edge_valid, ok = jax.vmap(_polygon, in_axes=(None, 0, None))(ego, boxes, reach)
+    vertices, ok = jax.vmap(_polygon, in_axes=(None, 0, None))(ego, boxes, reach)
     if valid is not None:
         ok = ok & valid
-    return Polygons(vertices, edge_valid, ok)
+    return Polygons(vertices, ok)
 
 
 def polygon_halfplanes(polygons: Polygons) -> jax.Array:
@@ -211,16 +214,12 @@ def polygon_halfplanes(polygons: Polygons) -> jax.Array:
     ``a p_x + b p_y + c > 0`` for all its E edges, i.e. strictly left of each counter-clockwise edge.
 
     ``a p_x + b p_y + c`` is cross(edge, p - vertex) as a linear function of p, with the constants
-    computed once per polygon, so that each point-edge test is two multiply-adds and a compare. A
-    zero-length edge is (0, 0, 1), which every point passes; every edge of an invalid polygon is
-    (0, 0, -1), which no point passes."""
+    computed once per polygon, so that each point-edge test is two multiply-adds and a compare. Every
+    edge of an invalid polygon is (0, 0, -1), which no point passes."""
     v = polygons.vertices
     edges = jnp.roll(v, -1, axis=-2) - v
     a, b = -edges[..., 1], edges[..., 0]
     c = -(a * v[..., 0] + b * v[..., 1])
-    c = jnp.where(polygons.edge_valid, c, 1.0)
-    a = jnp.where(polygons.edge_valid, a, 0.0)
-    b = jnp.where(polygons.edge_valid, b, 0.0)
     ok = polygons.valid[..., None]
     c = jnp.where(ok, c, -1.0)
     a = jnp.where(ok, a, 0.0)
