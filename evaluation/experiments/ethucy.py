@@ -48,14 +48,20 @@ MODELS = ("CV", "GMM", "cGMM", "rSLDS")
 MODES = ("single", "best20")
 CSV_COLUMNS = ("scene", "model", "mode", "ADE", "FDE", "NLL", "coverage90")
 
-#: Published ADE / FDE (m) to stand beside ours: (name, mode, ADE, FDE).
+#: Published ADE / FDE (m) to stand beside ours: (name, mode, ADE, FDE). Trajectron++'s ECCV 2020
+#: figures took each track's velocity and acceleration by central differences (``np.gradient``), so the
+#: last observed step's velocity used the first future position; its repository's issues #26, #40 and
+#: #53 (StanfordASL/Trajectron-plus-plus) record it, and #53 reran best-of-20 with the fixed derivative:
+#: per scene 0.67/1.18, 0.18/0.28, 0.30/0.54, 0.25/0.41, 0.18/0.32, whose average is the row below. No
+#: fixed most-likely figure is published.
 PUBLISHED = (
     ("Linear", "single", 0.79, 1.59),
     ("S-LSTM", "single", 0.72, 1.54),
     ("constant velocity (Schöller et al. 2020)", "single", 0.39, 0.83),
-    ("Trajectron++ most likely", "single", 0.37, 0.95),
+    ("Trajectron++ most likely (sees one future position)", "single", 0.37, 0.95),
     ("Social-GAN 20VP-20", "best20", 0.61, 1.21),
-    ("Trajectron++", "best20", 0.20, 0.39),
+    ("Trajectron++ (sees one future position)", "best20", 0.20, 0.39),
+    ("Trajectron++ with the velocity fixed (rerun in its issue #53)", "best20", 0.316, 0.546),
 )
 
 
@@ -244,6 +250,13 @@ def write_outputs(rows: list[dict[str, Any]], config: ETHUCYConfig, out: Path) -
         )
     lines += ["", "Published (average over the five scenes, ADE / FDE m):", ""]
     lines += [f"- {name} ({mode}): {ade:.2f} / {fde:.2f}" for name, mode, ade, fde in PUBLISHED]
+    lines += [
+        "",
+        "Trajectron++'s published runs computed the last observed velocity by central differences, which use "
+        "the first future position (StanfordASL/Trajectron-plus-plus issues #26, #40, #53); the fixed rerun "
+        "is the average of #53's per-scene table. Schöller et al.'s constant velocity cuts windows its own "
+        "way; on the Social-GAN windows used here its per-scene table averages 0.52 / 1.14.",
+    ]
     write_text(out / "ethucy.md", "\n".join(lines) + "\n")
     return [str(out / "ethucy.csv"), str(out / "ethucy.md")]
 
