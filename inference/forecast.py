@@ -104,9 +104,17 @@ def _check_params(model: SLDS, params: SLDSParams) -> None:
         C=(n, d),
         d=(n,),
         obs_var=(n,),
+        W=(k, model.transitions.input_dim) if model.transitions.input_dim else None,
     )
+    if model.transitions.input_dim:
+        raise ValueError(
+            "forecasting input-driven transitions is not supported: the futures would need the inputs of every "
+            "future step"
+        )
     for field, shape, value in zip(SLDSParams._fields, want, params, strict=True):
-        if tuple(jnp.shape(value)) != shape:
+        if shape is None and value is None:
+            continue
+        if shape is None or value is None or tuple(jnp.shape(value)) != shape:
             raise ValueError(
                 f"params.{field} has shape {tuple(jnp.shape(value))}, the model (K={k}, D={d}, N={n}) needs {shape}"
             )

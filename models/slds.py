@@ -5,7 +5,9 @@ Per sequence, discrete intent z_t in {0..K-1}, continuous state x_t in R^D, obse
 
 - ``z_0 ~ Cat(pi0)``, ``z_t | z_{t-1}, x_{t-1} ~ Cat(softmax(logits))`` with logits by
   :class:`Transitions`: ``stationary`` log P[z_{t-1}], ``recurrent`` log_P[z_{t-1}] + R x_{t-1} + r,
-  ``recurrent_only`` R x_{t-1} + r;
+  ``recurrent_only`` R x_{t-1} + r; either recurrent kind optionally with exogenous inputs u_t in R^M
+  (``Transitions(input_dim=M)``), which add W u_t to the logits of z_t (``inputs`` [B, T, M]: the
+  input at step t drives the switch into z_t, as in ssm's input-driven transitions);
 - ``x_0 | z_0 = k ~ N(mu0_k, Q0_k)``, ``x_t | z_t = k ~ N(A_k x_{t-1} + b_k, Q_k)``
   (:class:`AffineGaussianDynamics`);
 - ``y_t | x_t ~ N(C x_t + d, diag(s))`` (:class:`GaussianEmissions`; C general or the identity), or
@@ -15,7 +17,7 @@ Per sequence, discrete intent z_t in {0..K-1}, continuous state x_t in R^D, obse
 Every parameter is a sample site with a conjugate prior where the M-step is closed form: pi0 and the
 stationary rows ~ Dirichlet; per state, precision Q_k^-1 ~ Wishart and [A_k b_k] | Q_k ~ matrix
 normal; (mu0_k, Q0_k^-1) ~ Normal-Wishart; per output, precision 1/s_n ~ Gamma and [C_n d_n] | s_n
-~ Normal; the recurrence weights (log_P, R, r) ~ Normal (their M-step is Newton / L-BFGS).
+~ Normal; the recurrence weights (log_P, R, r, W) ~ Normal (their M-step is Newton / L-BFGS).
 
 Ragged batches: ``obs`` [B, T, N] padded with ``mask`` [B, T] bool. Padded steps mask the x and y
 sites; z keeps its (normalised) transition there, so it sums out to exactly 1 and a padded sequence
@@ -69,6 +71,8 @@ class SLDSParams(NamedTuple):
         A: [K, D, D]. b: [K, D]. Q: [K, D, D] dynamics noise covariance.
         C: [N, D]. d: [N]. obs_var: [N] diagonal emission noise variance (the observed-state
             variant carries C = I, d = 0, obs_var = 1, unused).
+        W: [K, M] input weights of input-driven transitions, or None (no inputs; the default, so
+            that models without inputs carry nothing for them).
     """
 
     log_init: jax.Array
@@ -83,6 +87,7 @@ class SLDSParams(NamedTuple):
     C: jax.Array
     d: jax.Array
     obs_var: jax.Array
+    W: jax.Array | None = None
 
 
 # --- swappable parts ------------------------------------------------------------------------------
@@ -99,7 +104,10 @@ class Transitions:
             interior).
         stickiness: extra Dirichlet mass on the diagonal of the stationary rows.
         logit_scale: prior standard deviation of log_P and r.
-        weight_scale: prior standard deviation of R (logits per unit of x).
+        weight_scale: prior standard deviation of R (logits per unit of x) and of W (logits per unit
+            of input).
+        input_dim: M >= 0 exogenous inputs per step driving the recurrent kinds' switches (W u_t in
+            the logits of z_t); 0, the default, for none.
     """
 
     kind: TransitionKind = "recurrent"
@@ -107,29 +115,41 @@ class Transitions:
     stickiness: float = 0.0
     logit_scale: float = 10.0
     weight_scale: float = 10.0
+    input_dim: int = 0
 
     def __post_init__(self) -> None:
         if self.kind not in ("stationary", "recurrent", "recurrent_only"):
             raise ValueError(f"transitions kind must be stationary, recurrent or recurrent_only, got {self.kind!r}")
         if self.concentration <= 0 or self.logit_scale <= 0 or self.weight_scale <= 0:
             raise ValueError("Transitions: concentration, logit_scale and weight_scale must be positive")
+        if int(self.input_dim) != self.input_dim or self.input_dim < 0:
+            raise ValueError(f"Transitions: input_dim must be a whole number >= 0, got {self.input_dim}")
+        if self.input_dim and self.kind == "stationary":
+            raise ValueError(
+                "Transitions: inputs drive the recurrent kinds only (stationary transitions have a closed-form "
+                "Dirichlet M-step that inputs would break); use kind='recurrent' with input_dim"
+            )
 
-    def sample(self, num_states: int, latent_dim: int) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-        """Sample sites ``pi0`` and the transition parameters; returns (log_init, trans_logits, R, r)."""
+    def sample(self, num_states: int, latent_dim: int) -> tuple[jax.Array, ...]:
+        """Sample sites ``pi0`` and the transition parameters; returns (log_init, trans_logits, R, r, W),
+        W None without inputs."""
         k, d = num_states, latent_dim
         pi0 = numpyro.sample("pi0", dist.Dirichlet(jnp.full(k, self.concentration)))
         zeros_r = jnp.zeros((k, d))
         if self.kind == "stationary":
             conc = jnp.full((k, k), self.concentration) + self.stickiness * jnp.eye(k)
             P = numpyro.sample("P", dist.Dirichlet(conc).to_event(1))
-            return jnp.log(pi0), jnp.log(P), zeros_r, jnp.zeros(k)
+            return jnp.log(pi0), jnp.log(P), zeros_r, jnp.zeros(k), None
         R = numpyro.sample("R", dist.Normal(0.0, self.weight_scale).expand([k, d]).to_event(2))
         r = numpyro.sample("r", dist.Normal(0.0, self.logit_scale).expand([k]).to_event(1))
+        W = None
+        if self.input_dim:
+            W = numpyro.sample("W", dist.Normal(0.0, self.weight_scale).expand([k, self.input_dim]).to_event(2))
         if self.kind == "recurrent":
             log_P = numpyro.sample("log_P", dist.Normal(0.0, self.logit_scale).expand([k, k]).to_event(2))
         else:
             log_P = jnp.zeros((k, k))
-        return jnp.log(pi0), log_P, R, r
+        return jnp.log(pi0), log_P, R, r, W
 
     def site_values(self, params: SLDSParams) -> dict[str, jax.Array]:
         sites = {"pi0": jnp.exp(params.log_init)}
@@ -137,6 +157,8 @@ class Transitions:
             sites["P"] = jnp.exp(params.trans_logits)
             return sites
         sites.update(R=params.R, r=params.r)
+        if self.input_dim:
+            sites["W"] = params.W
         if self.kind == "recurrent":
             sites["log_P"] = params.trans_logits
         return sites
@@ -316,7 +338,7 @@ class SLDS:
     def sample_params(self) -> SLDSParams:
         """Sample every parameter site (call inside the model's scope) and assemble them."""
         k, d, n = self.num_states, self.latent_dim, self.obs_dim
-        log_init, trans_logits, R, r = self.transitions.sample(k, d)
+        log_init, trans_logits, R, r, W = self.transitions.sample(k, d)
         with handlers.scope(prefix="dynamics", divider="/"):
             init_mean, init_cov, A, b, Q = self.dynamics.sample(k, d)
         if self.emissions is None:
@@ -324,7 +346,7 @@ class SLDS:
         else:
             with handlers.scope(prefix="emissions", divider="/"):
                 C, dd, obs_var = self.emissions.sample(n, d)
-        return SLDSParams(log_init, trans_logits, R, r, init_mean, init_cov, A, b, Q, C, dd, obs_var)
+        return SLDSParams(log_init, trans_logits, R, r, init_mean, init_cov, A, b, Q, C, dd, obs_var, W)
 
     def site_values(self, params: SLDSParams) -> dict[str, jax.Array]:
         """The parameter sites (full names) at point parameters, e.g. for ``handlers.substitute``."""
@@ -350,13 +372,17 @@ class SLDS:
         mask: jax.Array | None = None,
         num_sequences: int | None = None,
         num_steps: int | None = None,
+        inputs: jax.Array | None = None,
     ) -> None:
         """The generative model. ``obs`` [B, T, N] (y, or x for the observed-state variant) or None
-        with ``num_sequences`` and ``num_steps`` to sample; ``mask`` [B, T] bool marks valid steps."""
+        with ``num_sequences`` and ``num_steps`` to sample; ``mask`` [B, T] bool marks valid steps;
+        ``inputs`` [B, T, M] the exogenous inputs of input-driven transitions (``Transitions.input_dim``
+        = M; their values at padded steps are ignored)."""
         if obs is not None:
             num_sequences, num_steps = obs.shape[0], obs.shape[1]
         if num_sequences is None or num_steps is None:
             raise ValueError("SLDS needs obs, or num_sequences and num_steps to sample")
+        check_input_shape(inputs, self.transitions.input_dim, (num_sequences, num_steps), type(self).__name__)
         with handlers.scope(prefix=self.name, divider="/"):
             p = self.sample_params()
         # the scanned sites carry the prefix in their names: numpyro's enumerated scan looks up
@@ -369,11 +395,13 @@ class SLDS:
             d = self.latent_dim
             kind = self.transitions.kind
 
-            def step(carry, inputs):
+            def step(carry, step_data):
                 z_prev, x_prev = carry
-                t, valid_t, obs_now = inputs
+                t, valid_t, obs_now, u_now = step_data
+                if u_now is not None:
+                    u_now = jnp.where(valid_t[:, None], u_now, 0.0)
                 with numpyro.plate("sequences", num_sequences, dim=-1):
-                    logits = _logits(p, kind, z_prev, x_prev)
+                    logits = _logits(p, kind, z_prev, x_prev, u_now)
                     logits = jnp.where(t == 0, p.log_init, logits)
                     z = numpyro.sample(site + "z", dist.Categorical(logits=logits), infer={"enumerate": "parallel"})
                     loc = jnp.where(
@@ -395,31 +423,40 @@ class SLDS:
                 return (z, x), None
 
             init = (jnp.zeros(num_sequences, jnp.result_type(int)), jnp.zeros((num_sequences, d)))
-            xs = (jnp.arange(num_steps), valid.T, obs_t)
+            xs = (jnp.arange(num_steps), valid.T, obs_t, None if inputs is None else jnp.swapaxes(inputs, 0, 1))
             scan(step, init, xs, length=num_steps)
 
 
-def _logits(p: SLDSParams, kind: TransitionKind, z_prev: jax.Array, x_prev: jax.Array) -> jax.Array:
-    """[..., K] transition logits of z_t given z_{t-1} (any batch shape) and x_{t-1} [..., D]."""
+def _logits(
+    p: SLDSParams, kind: TransitionKind, z_prev: jax.Array, x_prev: jax.Array, u_now: jax.Array | None = None
+) -> jax.Array:
+    """[..., K] transition logits of z_t given z_{t-1} (any batch shape), x_{t-1} [..., D] and, for
+    input-driven transitions, the input u_t [..., M]."""
     if kind == "stationary":
         return p.trans_logits[z_prev]
-    rec = jnp.einsum("kd,...d->...k", p.R, x_prev) + p.r
+    rec = _recurrence(p, x_prev, _drive(p, u_now))
     if kind == "recurrent_only":
         return rec
     return p.trans_logits[z_prev] + rec
 
 
 def sample_step(
-    rng_key: jax.Array, params: SLDSParams, kind: TransitionKind, z_prev: jax.Array, x_prev: jax.Array
+    rng_key: jax.Array,
+    params: SLDSParams,
+    kind: TransitionKind,
+    z_prev: jax.Array,
+    x_prev: jax.Array,
+    u_now: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """One step t >= 1 of the generative model at point parameters, for any batch shape:
-    ``z_t ~ Cat(softmax(logits(z_{t-1}, x_{t-1})))`` and ``x_t ~ N(A_z x_{t-1} + b_z, Q_z)``.
-    ``z_prev`` [...] int, ``x_prev`` [..., D] -> (z [...], x [..., D]); no emission."""
+    ``z_t ~ Cat(softmax(logits(z_{t-1}, x_{t-1}, u_t)))`` and ``x_t ~ N(A_z x_{t-1} + b_z, Q_z)``.
+    ``z_prev`` [...] int, ``x_prev`` [..., D], ``u_now`` [..., M] (input-driven transitions only)
+    -> (z [...], x [..., D]); no emission."""
     k_z, k_x = jax.random.split(rng_key)
     # inverse CDF of the unnormalised probabilities: one uniform per draw (Gumbel-max needs K, and
     # dominates a long rollout's cost); the running sum as a triangular matmul (faster than cumsum
     # on CPU); the draws flat then reshaped (threefry compiles several times faster for 1-d shapes)
-    logits = _logits(params, kind, z_prev, x_prev)
+    logits = _logits(params, kind, z_prev, x_prev, u_now)
     k = logits.shape[-1]
     weights = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
     cdf = jnp.matmul(weights, jnp.triu(jnp.ones((k, k), weights.dtype)), precision=jax.lax.Precision.HIGHEST)
@@ -433,9 +470,28 @@ def sample_step(
 # --- log densities of one sequence at point parameters -------------------------------------------
 
 
-def _recurrence(params: SLDSParams, x_prev: jax.Array) -> jax.Array:
-    """[..., K] the x-dependent logits R x_{t-1} + r for x_prev [..., D]."""
-    return jnp.einsum("kd,...d->...k", params.R, x_prev) + params.r
+def _drive(params: SLDSParams, u: jax.Array | None) -> jax.Array | None:
+    """[..., K] the input logits W u for inputs u [..., M]; None without inputs. Inputs given to a
+    model without input weights, or input weights without inputs, are refused: either is a caller's
+    mistake that would otherwise be silently ignored."""
+    if (u is None) != (params.W is None):
+        raise ValueError(
+            "input-driven transitions: inputs were given but the parameters have no input weights W"
+            if params.W is None
+            else "input-driven transitions need inputs [..., T, M] (the parameters carry input weights W)"
+        )
+    return None if u is None else jnp.einsum("km,...m->...k", params.W, u)
+
+
+def _step_drive(params: SLDSParams, inputs: jax.Array | None) -> jax.Array | None:
+    """[..., T-1, K] W u_t for the transitions into steps t = 1..T-1, from inputs [..., T, M]."""
+    return _drive(params, None if inputs is None else inputs[..., 1:, :])
+
+
+def _recurrence(params: SLDSParams, x_prev: jax.Array, drive: jax.Array | None = None) -> jax.Array:
+    """[..., K] the x-dependent logits R x_{t-1} + r (+ W u_t, ``drive``) for x_prev [..., D]."""
+    rec = jnp.einsum("kd,...d->...k", params.R, x_prev) + params.r
+    return rec if drive is None else rec + drive
 
 
 def _shifted_exponentials(trans_logits: jax.Array, rec: jax.Array) -> tuple[jax.Array, ...]:
@@ -478,49 +534,64 @@ def _row_normaliser_bwd(residuals, g: jax.Array):
 _row_normaliser.defvjp(_row_normaliser_fwd, _row_normaliser_bwd)
 
 
-def transition_log_probs(params: SLDSParams, kind: TransitionKind, x: jax.Array) -> jax.Array:
-    """[..., T-1, K, K] log p(z_t = j | z_{t-1} = i, x_{t-1}) for x [..., T, D] (rows normalised)."""
+def transition_log_probs(
+    params: SLDSParams, kind: TransitionKind, x: jax.Array, inputs: jax.Array | None = None
+) -> jax.Array:
+    """[..., T-1, K, K] log p(z_t = j | z_{t-1} = i, x_{t-1}, u_t) for x [..., T, D] and, for
+    input-driven transitions, inputs [..., T, M] (rows normalised; batch dimensions broadcast)."""
     k = params.log_init.shape[-1]
     x_prev = x[..., :-1, :]
+    drive = _step_drive(params, inputs)
     if kind == "stationary":
         lp = jax.nn.log_softmax(params.trans_logits, axis=-1)
         return jnp.broadcast_to(lp, (*x_prev.shape[:-1], k, k))
-    rec = _recurrence(params, x_prev)  # [..., T-1, K]
+    rec = _recurrence(params, x_prev, drive)  # [..., T-1, K]
     if kind == "recurrent_only":
         return jnp.broadcast_to(jax.nn.log_softmax(rec, axis=-1)[..., None, :], (*rec.shape[:-1], k, k))
     return params.trans_logits + rec[..., None, :] - _row_normaliser(params.trans_logits, rec)[..., :, None]
 
 
-def transition_normaliser(params: SLDSParams, kind: TransitionKind, x: jax.Array) -> jax.Array:
+def transition_normaliser(
+    params: SLDSParams, kind: TransitionKind, x: jax.Array, inputs: jax.Array | None = None
+) -> jax.Array:
     """[..., T-1, K] log sum_j exp(logits[i, j]) of the transition logits of every row i at every step
-    t >= 1, for x [..., T, D]: log p(z_t = j | z_{t-1} = i, x_{t-1}) = logits[i, j] - normaliser[i]."""
+    t >= 1, for x [..., T, D] (and inputs [..., T, M]): log p(z_t = j | z_{t-1} = i, x_{t-1}, u_t) =
+    logits[i, j] - normaliser[i]."""
     k = params.log_init.shape[-1]
     x_prev = x[..., :-1, :]
+    drive = _step_drive(params, inputs)
     if kind == "stationary":
         return jnp.broadcast_to(logsumexp(params.trans_logits, axis=-1), (*x_prev.shape[:-1], k))
-    rec = _recurrence(params, x_prev)
+    rec = _recurrence(params, x_prev, drive)
     if kind == "recurrent_only":
         return jnp.broadcast_to(logsumexp(rec, axis=-1, keepdims=True), rec.shape)
     return _row_normaliser(params.trans_logits, rec)
 
 
-def transition_log_lik(params: SLDSParams, kind: TransitionKind, x: jax.Array, weights: jax.Array) -> jax.Array:
-    """[...] sum over t, i, j of ``weights[..., t, i, j]`` log p(z_t = j | z_{t-1} = i, x_{t-1}) for
-    x [..., T, D] and weights [..., T-1, K, K] (batch dimensions broadcast; e.g. q(z_{t-1}, z_t)).
+def transition_log_lik(
+    params: SLDSParams, kind: TransitionKind, x: jax.Array, weights: jax.Array, inputs: jax.Array | None = None
+) -> jax.Array:
+    """[...] sum over t, i, j of ``weights[..., t, i, j]`` log p(z_t = j | z_{t-1} = i, x_{t-1}, u_t) for
+    x [..., T, D], weights [..., T-1, K, K] (batch dimensions broadcast; e.g. q(z_{t-1}, z_t)) and, for
+    input-driven transitions, inputs [..., T, M].
 
     Equal to ``sum(weights * transition_log_probs(...))`` but never forms the [T-1, K, K] log
     probabilities: the linear part needs only the row and column sums of the weights, and the
     normaliser is one value per row (:func:`transition_normaliser`). This is the cost of the recurrence in
     the Laplace step and the L-BFGS M-step."""
+    drive = _step_drive(params, inputs)
     if kind == "stationary":
         return jnp.sum(weights * jax.nn.log_softmax(params.trans_logits, axis=-1), axis=(-3, -2, -1))
-    linear = jnp.sum(jnp.sum(weights, axis=-2) * _recurrence(params, x[..., :-1, :]), axis=(-2, -1))
+    linear = jnp.sum(jnp.sum(weights, axis=-2) * _recurrence(params, x[..., :-1, :], drive), axis=(-2, -1))
     if kind == "recurrent":
         linear = linear + jnp.sum(weights * params.trans_logits, axis=(-3, -2, -1))
-    return linear - jnp.sum(jnp.sum(weights, axis=-1) * transition_normaliser(params, kind, x), axis=(-2, -1))
+    normaliser = transition_normaliser(params, kind, x, inputs)
+    return linear - jnp.sum(jnp.sum(weights, axis=-1) * normaliser, axis=(-2, -1))
 
 
-def transition_curvature(params: SLDSParams, kind: TransitionKind, x: jax.Array, weights: jax.Array) -> jax.Array:
+def transition_curvature(
+    params: SLDSParams, kind: TransitionKind, x: jax.Array, weights: jax.Array, inputs: jax.Array | None = None
+) -> jax.Array:
     """[..., T-1, D, D] the negative Hessian of :func:`transition_log_lik` in x_{t-1}, per step (the
     term is a sum of functions of single steps, so its Hessian is block diagonal; zero for
     stationary transitions). With q_i = sum_j weights[t, i, j] and p_i the softmax row i at step t:
@@ -529,9 +600,10 @@ def transition_curvature(params: SLDSParams, kind: TransitionKind, x: jax.Array,
     d = x.shape[-1]
     k = params.log_init.shape[-1]
     shape = (*jnp.broadcast_shapes(x.shape[:-2], weights.shape[:-3]), x.shape[-2] - 1, d, d)
+    drive = _step_drive(params, inputs)
     if kind == "stationary":
         return jnp.zeros(shape, x.dtype)
-    rec = _recurrence(params, x[..., :-1, :])  # [..., T-1, K]
+    rec = _recurrence(params, x[..., :-1, :], drive)  # [..., T-1, K]
     row = jnp.sum(weights, axis=-1)  # [..., T-1, K]
     r_outer = jnp.einsum("jd,je->jde", params.R, params.R).reshape(k, d * d)
     if kind == "recurrent_only":
@@ -605,3 +677,31 @@ def check_sequences(obs: jax.Array, mask: jax.Array | None, dim: int, name: str,
     if (lengths < min_length).any():
         b = int(np.flatnonzero(lengths < min_length)[0])
         raise ValueError(f"{name}: sequence {b} has {lengths[b]} valid steps, fewer than the {min_length} needed")
+
+
+def check_input_shape(inputs: jax.Array | None, input_dim: int, shape: tuple[int, int], name: str) -> None:
+    """Shape errors for exogenous inputs (static, so also under jit): None exactly when ``input_dim``
+    is 0, else [B, T, input_dim] with (B, T) = ``shape``, the data's."""
+    if inputs is None:
+        if input_dim:
+            raise ValueError(f"{name}: the transitions take {input_dim} inputs per step (pass inputs [B, T, M])")
+        return
+    if not input_dim:
+        raise ValueError(f"{name}: inputs were given but the transitions take none (Transitions(input_dim=0))")
+    if tuple(inputs.shape) != (*shape, input_dim):
+        want = (*shape, input_dim)
+        raise ValueError(f"{name}: inputs must be [sequences, steps, inputs] = {want}, got {tuple(inputs.shape)}")
+
+
+def check_inputs(inputs: jax.Array | None, mask: jax.Array | None, input_dim: int, shape: tuple[int, int],
+                 name: str) -> None:
+    """:func:`check_input_shape`, and (host-side) no non-finite input at a valid step."""
+    check_input_shape(inputs, input_dim, shape, name)
+    if inputs is None:
+        return
+    u = np.asarray(inputs)
+    valid = np.ones(shape, bool) if mask is None else np.asarray(mask, bool)
+    bad = ~np.isfinite(u) & valid[..., None]
+    if bad.any():
+        b, t, _ = np.argwhere(bad)[0]
+        raise ValueError(f"{name}: inputs have a non-finite value in sequence {b} at step {t} (mask it or clean it)")

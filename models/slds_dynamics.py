@@ -257,7 +257,9 @@ class SLDSDynamics:
         model = fitted.guide.model
         if model.latent_dim != STATE_DIM:
             raise ValueError(f"fitted: the rSLDS state has {model.latent_dim} dims, the kinematic state {STATE_DIM}")
-        params = SLDSParams(*(np.asarray(v, dtype=np.float64) for v in fitted.params))
+        if fitted.params.W is not None:
+            raise ValueError("fitted: input-driven transitions; the slots have no inputs to drive them")
+        params = jax.tree_util.tree_map(lambda v: np.asarray(v, dtype=np.float64), fitted.params)
         if model.emissions is not None:
             if model.emissions.kind != "identity":
                 raise ValueError("fitted: general emissions; its latent state is not the kinematic state")
@@ -284,7 +286,7 @@ class SLDSDynamics:
         return tuple(jnp.asarray(a, dtype) for a in (to_model, to_world, shift))
 
     def _params(self, dtype) -> SLDSParams:
-        return SLDSParams(*(jnp.asarray(v, dtype) for v in self.params))
+        return jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), self.params)
 
     # --- the Dynamics protocol -------------------------------------------------------------------
 
@@ -322,7 +324,7 @@ class SLDSDynamics:
     # --- value semantics (arrays are not hashable) -----------------------------------------------
 
     def _key(self) -> tuple:
-        arrays = tuple((a.shape, a.tobytes()) for a in self.params)
+        arrays = tuple((a.shape, a.tobytes()) for a in jax.tree_util.tree_leaves(self.params))
         return (arrays, self.scale, self.kind, self.velocity_std, self.origin, self.heading, self.points_per_axis)
 
     def __eq__(self, other: object) -> bool:
@@ -346,8 +348,12 @@ def _checked_params(params: SLDSParams, kind: TransitionKind) -> SLDSParams:
     chain without a unique stationary distribution."""
     if not isinstance(params, SLDSParams):
         raise ValueError(f"SLDSDynamics.params must be SLDSParams, got {type(params).__name__}")
+    if params.W is not None:
+        raise ValueError("SLDSDynamics.params.W: input-driven transitions; the slots have no inputs to drive them")
     arrays = {}
     for name, value in zip(params._fields, params, strict=True):
+        if value is None:
+            continue
         arr = np.array(value, dtype=np.float64)
         arr.flags.writeable = False
         arrays[name] = arr

@@ -50,6 +50,7 @@ from navsds.inference.lds import (
 from navsds.models.slds import (
     SLDS,
     SLDSParams,
+    check_inputs,
     check_sequences,
     dynamics_log_lik,
     emission_log_lik,
@@ -93,6 +94,11 @@ class SLDSState(NamedTuple):
 
 def _mask(obs: jax.Array, mask: jax.Array | None) -> jax.Array:
     return jnp.ones(obs.shape[:2], bool) if mask is None else jnp.asarray(mask, bool)
+
+
+def _clean_inputs(inputs: jax.Array | None, valid: jax.Array) -> jax.Array | None:
+    """Inputs [B, T, M] with zeros at padded steps (whatever is there must not reach a normaliser)."""
+    return None if inputs is None else jnp.where(valid[..., None], inputs, 0.0)
 
 
 def _outer(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -189,14 +195,15 @@ class SLDSGuide:
 
     # --- q(z) ---------------------------------------------------------------------------------
 
-    def _trans_terms(self, params: SLDSParams, xs: jax.Array) -> jax.Array:
-        """[T-1, K, K] Monte Carlo E_q[log p(z_t | z_{t-1}, x_{t-1})] over draws xs [S, T, D]."""
-        return jnp.mean(transition_log_probs(params, self.model.transitions.kind, xs), axis=0)
+    def _trans_terms(self, params: SLDSParams, xs: jax.Array, u: jax.Array | None) -> jax.Array:
+        """[T-1, K, K] Monte Carlo E_q[log p(z_t | z_{t-1}, x_{t-1}, u_t)] over draws xs [S, T, D]
+        (inputs u [T, M] or None)."""
+        return jnp.mean(transition_log_probs(params, self.model.transitions.kind, xs, u), axis=0)
 
-    def _zstep(self, params, mean, cov, cross, xs, valid):
+    def _zstep(self, params, mean, cov, cross, xs, valid, u):
         """q(z) for one sequence: (marginals, pairwise, entropy)."""
         dyn = expected_dynamics_log_lik(params, mean, cov, cross)
-        trans = self._trans_terms(params, xs)
+        trans = self._trans_terms(params, xs, u)
         post = forward_backward(params.log_init, trans, dyn, valid)
         entropy = post.log_normalizer - expected_potential(
             post.marginals, post.pairwise, params.log_init, trans, jnp.where(valid[:, None], dyn, 0.0)
@@ -205,15 +212,15 @@ class SLDSGuide:
 
     # --- q(x): Laplace ------------------------------------------------------------------------
 
-    def _objective(self, params, x, y, marg, pair, valid):
+    def _objective(self, params, x, y, marg, pair, valid, u):
         """E_q(z)[log p(x, y, z)] up to terms free of x, for one sequence (ghost N(0, I) at padded steps)."""
         w = valid.astype(x.dtype)
         val = jnp.sum(w * emission_log_lik(params, x, y))
         val += jnp.sum(marg * dynamics_log_lik(params, x))  # marg is zero at padded steps
-        val += transition_log_lik(params, self.model.transitions.kind, x, pair)
+        val += transition_log_lik(params, self.model.transitions.kind, x, pair, u)
         return val - 0.5 * jnp.sum((1.0 - w)[:, None] * x**2)
 
-    def _precision_blocks(self, params, x, marg, pair, valid):
+    def _precision_blocks(self, params, x, marg, pair, valid, u):
         """Negative Hessian of :meth:`_objective` in x: (diag [T, D, D], lower [T-1, D, D])."""
         d = x.shape[-1]
         w = valid.astype(x.dtype)
@@ -232,16 +239,16 @@ class SLDSGuide:
         diag = diag.at[:-1].add(blocks(marg[1:], at_q_a))
         lower = -blocks(marg[1:], q_inv @ params.A)
         if self.model.transitions.kind != "stationary":
-            diag = diag.at[:-1].add(transition_curvature(params, self.model.transitions.kind, x, pair))
+            diag = diag.at[:-1].add(transition_curvature(params, self.model.transitions.kind, x, pair, u))
         return diag, lower
 
-    def _xstep(self, params, x, y, marg, pair, valid):
+    def _xstep(self, params, x, y, marg, pair, valid, u):
         """Laplace q(x) for one sequence: (mode, cov, cross, logdet J)."""
-        obj = lambda v: self._objective(params, v, y, marg, pair, valid)  # noqa: E731
+        obj = lambda v: self._objective(params, v, y, marg, pair, valid, u)  # noqa: E731
         grad = jax.grad(obj)
 
         def newton(x, _):
-            chol = block_cholesky(*self._precision_blocks(params, x, marg, pair, valid))
+            chol = block_cholesky(*self._precision_blocks(params, x, marg, pair, valid, u))
             step = block_solve(chol, grad(x))
             cands = jnp.stack([x + step, x + 0.5 * step, x + 0.25 * step, x])
             vals = jax.vmap(obj)(cands)
@@ -249,14 +256,17 @@ class SLDSGuide:
             return cands[jnp.argmax(vals)], None
 
         x, _ = jax.lax.scan(newton, x, None, length=self.newton_steps)
-        chol = block_cholesky(*self._precision_blocks(params, x, marg, pair, valid))
+        chol = block_cholesky(*self._precision_blocks(params, x, marg, pair, valid, u))
         cov, cross = block_covariances(chol)
         return x, cov, cross, block_logdet(chol), chol
 
     # --- M-step -------------------------------------------------------------------------------
 
-    def _m_step(self, state: SLDSState, y: jax.Array, valid: jax.Array, xs: jax.Array) -> SLDSParams:
-        """MAP parameters given q(z), q(x) and the draws ``xs`` [B, S, T, D] (for the recurrence)."""
+    def _m_step(
+        self, state: SLDSState, y: jax.Array, valid: jax.Array, xs: jax.Array, u: jax.Array | None = None
+    ) -> SLDSParams:
+        """MAP parameters given q(z), q(x) and the draws ``xs`` [B, S, T, D] (for the recurrence;
+        inputs ``u`` [B, T, M] or None)."""
         m = self.model
         p = state.params
         dyn = m.dynamics
@@ -312,7 +322,7 @@ class SLDSGuide:
         new = p._replace(
             log_init=log_init, init_mean=init_mean, init_cov=init_cov, A=A, b=b, Q=Q, C=C, d=dd, obs_var=obs_var
         )
-        return self._transition_m_step(new, pair, xs)
+        return self._transition_m_step(new, pair, xs, u)
 
     def _emission_m_step(self, exx, mean, y, w, current: SLDSParams):
         em = self.model.emissions
@@ -391,7 +401,9 @@ class SLDSGuide:
         prec = (a0 - 1.0 + 0.5 * (1.0 + tot)) / (b0 + 0.5 * psi)
         return C, dd, 1.0 / prec
 
-    def _transition_m_step(self, params: SLDSParams, pair: jax.Array, xs: jax.Array) -> SLDSParams:
+    def _transition_m_step(
+        self, params: SLDSParams, pair: jax.Array, xs: jax.Array, u: jax.Array | None
+    ) -> SLDSParams:
         tr = self.model.transitions
         if tr.kind == "stationary":
             counts = jnp.sum(pair, axis=(0, 1)) + tr.concentration - 1.0 + tr.stickiness * jnp.eye(pair.shape[-1])
@@ -407,21 +419,26 @@ class SLDSGuide:
         col_x = jnp.einsum("btk,bstd->kd", col, xs[:, :, :-1]) / num_draws
         col_n = jnp.sum(col, axis=(0, 1))
         counts = jnp.sum(pair, axis=(0, 1))
+        u_draws = None if u is None else u[:, None]  # [B, 1, T, M], shared by the draws
+        col_u = None if u is None else jnp.einsum("btk,btm->km", col, u[:, 1:])
 
         def loss(theta):
-            log_p, R, r = theta
-            pp = params._replace(trans_logits=log_p, R=R, r=r)
+            log_p, R, r, W = theta
+            pp = params._replace(trans_logits=log_p, R=R, r=r, W=W)
             fit = jnp.sum(R * col_x) + jnp.sum(r * col_n)
             if tr.kind == "recurrent":
                 fit += jnp.sum(counts * log_p)
-            fit -= jnp.sum(row * transition_normaliser(pp, tr.kind, xs)) / num_draws
+            fit -= jnp.sum(row * transition_normaliser(pp, tr.kind, xs, u_draws)) / num_draws
             prior = -0.5 * (jnp.sum(R**2) / tr.weight_scale**2 + jnp.sum(r**2) / tr.logit_scale**2)
+            if W is not None:
+                fit += jnp.sum(W * col_u)
+                prior -= 0.5 * jnp.sum(W**2) / tr.weight_scale**2
             if tr.kind == "recurrent":
                 prior -= 0.5 * jnp.sum(log_p**2) / tr.logit_scale**2
             # scaled per transition so that L-BFGS's first step has a sensible length
             return -(fit + prior) / total
 
-        theta = (params.trans_logits if tr.kind == "recurrent" else jnp.zeros((k, k)), params.R, params.r)
+        theta = (params.trans_logits if tr.kind == "recurrent" else jnp.zeros((k, k)), params.R, params.r, params.W)
         # backtracking (Armijo) instead of the default zoom search: a few evaluations per step, not ~20
         opt = optax.lbfgs(linesearch=optax.scale_by_backtracking_linesearch(max_backtracking_steps=8, store_grad=True))
         value_and_grad = optax.value_and_grad_from_state(loss)
@@ -433,26 +450,30 @@ class SLDSGuide:
             return (optax.apply_updates(theta, updates), opt_state), None
 
         (theta, _), _ = jax.lax.scan(body, (theta, opt.init(theta)), None, length=self.lbfgs_steps)
-        log_p, R, r = theta
-        return params._replace(trans_logits=log_p, R=R, r=r)
+        log_p, R, r, W = theta
+        return params._replace(trans_logits=log_p, R=R, r=r, W=W)
 
     # --- sweep --------------------------------------------------------------------------------
 
-    def update(self, state: SLDSState, obs: jax.Array, mask: jax.Array | None = None) -> SLDSState:
-        """One Laplace-EM sweep: q(z), q(x), then the parameters."""
+    def update(
+        self, state: SLDSState, obs: jax.Array, mask: jax.Array | None = None, inputs: jax.Array | None = None
+    ) -> SLDSState:
+        """One Laplace-EM sweep: q(z), q(x), then the parameters (``inputs`` [B, T, M]: those of
+        input-driven transitions)."""
         valid = _mask(obs, mask)
+        u = _clean_inputs(inputs, valid)
         key, k_z, k_m = jax.random.split(state.rng_key, 3)
         params = state.params
         observed = self.model.observed_state
         xs = self._draws(k_z, state, valid)
         marg, pair, ent = jax.vmap(lambda *a: self._zstep(params, *a))(
-            state.x_mean, state.x_cov, state.x_cross, xs, valid
+            state.x_mean, state.x_cov, state.x_cross, xs, valid, u
         )
         if observed:
             mean, cov, cross, logdet, chol = state.x_mean, state.x_cov, state.x_cross, state.x_logdet, state.x_chol
         else:
             mean, cov, cross, logdet, chol = jax.vmap(lambda *a: self._xstep(params, *a))(
-                state.x_mean, obs, marg, pair, valid
+                state.x_mean, obs, marg, pair, valid, u
             )
         state = state._replace(
             x_mean=mean,
@@ -468,10 +489,15 @@ class SLDSGuide:
         if self.fixed_params:
             return state
         xs = self._draws(k_m, state, valid)
-        return state._replace(params=self._m_step(state, obs, valid, xs))
+        return state._replace(params=self._m_step(state, obs, valid, xs, u))
 
     def init_from_params(
-        self, rng_key: jax.Array, params: SLDSParams, obs: jax.Array, mask: jax.Array | None = None
+        self,
+        rng_key: jax.Array,
+        params: SLDSParams,
+        obs: jax.Array,
+        mask: jax.Array | None = None,
+        inputs: jax.Array | None = None,
     ) -> SLDSState:
         """A state at given parameters (e.g. fitted ones, on held-out data): x from the least-squares
         inverse of the emissions, uniform q(z), then one Laplace step."""
@@ -492,7 +518,8 @@ class SLDSGuide:
         )
         if self.model.observed_state:
             return state
-        mean, cov, cross, logdet, chol = jax.vmap(lambda *a: self._xstep(params, *a))(x0, obs, marg, pair, valid)
+        u = _clean_inputs(inputs, valid)
+        mean, cov, cross, logdet, chol = jax.vmap(lambda *a: self._xstep(params, *a))(x0, obs, marg, pair, valid, u)
         return state._replace(x_mean=mean, x_cov=cov, x_cross=cross, x_logdet=logdet, x_chol=chol)
 
     def _draws(self, key: jax.Array, state: SLDSState, valid: jax.Array) -> jax.Array:
@@ -505,23 +532,28 @@ class SLDSGuide:
 
     # --- objective ----------------------------------------------------------------------------
 
-    def elbo(self, state: SLDSState, obs: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    def elbo(
+        self, state: SLDSState, obs: jax.Array, mask: jax.Array | None = None, inputs: jax.Array | None = None
+    ) -> jax.Array:
         """The ELBO (nats, summed over sequences) of ``state``; MC over ``num_samples`` draws of q(x)
         for the recurrence normaliser (see the module docstring)."""
         valid = _mask(obs, mask)
-        return jnp.sum(self.sequence_elbo(state, obs, valid)) + self.model.log_prior(state.params)
+        return jnp.sum(self.sequence_elbo(state, obs, valid, inputs)) + self.model.log_prior(state.params)
 
-    def sequence_elbo(self, state: SLDSState, obs: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    def sequence_elbo(
+        self, state: SLDSState, obs: jax.Array, mask: jax.Array | None = None, inputs: jax.Array | None = None
+    ) -> jax.Array:
         """[B] per-sequence ELBO without the parameter prior."""
         valid = _mask(obs, mask)
+        u = _clean_inputs(inputs, valid)
         params = state.params
         d = self.model.latent_dim
         xs = self._draws(jax.random.fold_in(state.rng_key, 1), state, valid)
 
-        def one(mean, cov, cross, logdet, marg, pair, ent, y, xs_b, v):
+        def one(mean, cov, cross, logdet, marg, pair, ent, y, xs_b, v, u_b):
             w = v.astype(mean.dtype)
             dyn = expected_dynamics_log_lik(params, mean, cov, cross)
-            trans = self._trans_terms(params, xs_b)
+            trans = self._trans_terms(params, xs_b, u_b)
             val = expected_potential(marg, pair, params.log_init, trans, jnp.where(v[:, None], dyn, 0.0)) + ent
             if not self.model.observed_state:
                 val += jnp.sum(w * expected_emission_log_lik(params, mean, cov, y))
@@ -539,11 +571,14 @@ class SLDSGuide:
             obs,
             xs,
             valid,
+            u,
         )
 
     # --- initialisation -----------------------------------------------------------------------
 
-    def init(self, rng_key: jax.Array, obs: jax.Array, mask: jax.Array | None = None) -> SLDSState:
+    def init(
+        self, rng_key: jax.Array, obs: jax.Array, mask: jax.Array | None = None, inputs: jax.Array | None = None
+    ) -> SLDSState:
         """PCA states -> k-means segmentation of (x_t, x_t - x_{t-1}) -> ARHMM EM on the PCA states
         (the same transitions, exact E-step) -> Laplace q(x) around the PCA states.
 
@@ -554,9 +589,11 @@ class SLDSGuide:
         ``rng_key`` (the k-means seeds and the MC draws), so reproducible; run several keys with
         ``CAVI.run(..., num_restarts=)`` to also restart the Laplace-EM and keep the best ELBO.
 
-        Shapes: ``obs`` [B, T, N], ``mask`` [B, T] (True = valid step)."""
+        Shapes: ``obs`` [B, T, N], ``mask`` [B, T] (True = valid step), ``inputs`` [B, T, M] (those
+        of input-driven transitions; the ARHMM fits their weights too)."""
         m = self.model
         valid = _mask(obs, mask)
+        u = _clean_inputs(inputs, valid)
         k, d = m.num_states, m.latent_dim
         key_km, key_state, key_arhmm = jax.random.split(rng_key, 3)
         w = valid.astype(obs.dtype)
@@ -582,9 +619,9 @@ class SLDSGuide:
             SLDS(k, d, transitions=m.transitions, dynamics=m.dynamics, emissions=None), lbfgs_steps=self.lbfgs_steps
         )
         keys = jax.random.split(key_km, self.init_restarts)
-        states = jax.vmap(lambda kk: self._segment(arhmm, kk, key_state, x0, valid))(keys)
+        states = jax.vmap(lambda kk: self._segment(arhmm, kk, key_state, x0, valid, u))(keys)
         # exact for the observed-state variant (no Monte Carlo): the ARHMM's log joint of the PCA states
-        scores = jax.vmap(lambda s: arhmm.elbo(s, x0, valid))(states)
+        scores = jax.vmap(lambda s: arhmm.elbo(s, x0, valid, u))(states)
         best = jnp.argmax(jnp.where(jnp.isfinite(scores), scores, -jnp.inf))
         state = jax.tree_util.tree_map(lambda a: a[best], states)
         if not m.observed_state and m.emissions.kind != "identity":
@@ -594,12 +631,18 @@ class SLDSGuide:
         if m.observed_state:
             return state
         mean, cov, cross, logdet, chol = jax.vmap(lambda *a: self._xstep(params, *a))(
-            x0, obs, state.marginals, state.pairwise, valid
+            x0, obs, state.marginals, state.pairwise, valid, u
         )
         return state._replace(x_mean=mean, x_cov=cov, x_cross=cross, x_logdet=logdet, x_chol=chol)
 
     def _segment(
-        self, arhmm: SLDSGuide, key_km: jax.Array, key_state: jax.Array, x0: jax.Array, valid: jax.Array
+        self,
+        arhmm: SLDSGuide,
+        key_km: jax.Array,
+        key_state: jax.Array,
+        x0: jax.Array,
+        valid: jax.Array,
+        u: jax.Array | None = None,
     ) -> SLDSState:
         """One segmentation restart on the PCA states ``x0`` [B, T, D]: k-means on (x_t, x_t - x_{t-1})
         (segments of similar affine dynamics), a hard-segmentation M-step, then ``init_arhmm_iters``
@@ -628,19 +671,23 @@ class SLDSGuide:
             C=jnp.eye(d),
             d=jnp.zeros(d),
             obs_var=jnp.ones(d),
+            W=jnp.zeros((k, self.model.transitions.input_dim)) if self.model.transitions.input_dim else None,
         )
         eye_chol = BlockCholesky(zeros_cov + jnp.eye(d), zeros_cov[:, 1:])
         state = SLDSState(
             p0, x0, zeros_cov, zeros_cov[:, 1:], jnp.zeros(b_), eye_chol, marg, pair, jnp.zeros(b_), key_state
         )
-        state = state._replace(params=arhmm._m_step(state, x0, valid, x0[:, None]))
-        return jax.lax.fori_loop(0, self.init_arhmm_iters, lambda _, s: arhmm.update(s, x0, valid), state)
+        state = state._replace(params=arhmm._m_step(state, x0, valid, x0[:, None], u))
+        return jax.lax.fori_loop(0, self.init_arhmm_iters, lambda _, s: arhmm.update(s, x0, valid, u), state)
 
     # --- checks and the numpyro guide --------------------------------------------------------
 
-    def check_input(self, obs: jax.Array, mask: jax.Array | None = None) -> None:
-        """Clear errors before fitting: shape [B, T, N], NaN at valid steps, sequences of < 2 steps."""
-        check_sequences(obs, mask, self.model.obs_dim, type(self.model).__name__, min_length=2)
+    def check_input(self, obs: jax.Array, mask: jax.Array | None = None, inputs: jax.Array | None = None) -> None:
+        """Clear errors before fitting: shape [B, T, N], NaN at valid steps, sequences of < 2 steps;
+        inputs of the wrong shape, missing or unexpected, or non-finite at valid steps."""
+        name = type(self.model).__name__
+        check_sequences(obs, mask, self.model.obs_dim, name, min_length=2)
+        check_inputs(inputs, mask, self.model.transitions.input_dim, tuple(obs.shape[:2]), name)
 
     def site_values(self, state: SLDSState) -> dict[str, jax.Array]:
         """The model's parameter sites (full names, e.g. ``slds/dynamics/precision``) at the state's
@@ -662,7 +709,7 @@ class SLDSGuide:
         model = self.model
         sites = model.site_values(state.params)
 
-        def guide(obs=None, mask=None, num_sequences=None, num_steps=None):
+        def guide(obs=None, mask=None, num_sequences=None, num_steps=None, inputs=None):
             for name, value in sites.items():
                 numpyro.sample(name, dist.Delta(value, event_dim=jnp.ndim(value)))
             if not model.observed_state:
@@ -713,17 +760,21 @@ class GaussianChain(dist.Distribution):
         return -0.5 * jnp.sum(lt_r**2, axis=(-3, -2, -1)) + 0.5 * jnp.sum(logdet) - 0.5 * n * _LOG_2PI
 
 
-def observed_log_likelihood(model: SLDS, params: SLDSParams, x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+def observed_log_likelihood(
+    model: SLDS, params: SLDSParams, x: jax.Array, mask: jax.Array | None = None, inputs: jax.Array | None = None
+) -> jax.Array:
     """[B] exact log p(x | params) of the observed-state variant (recurrent ARHMM), z summed out by
-    the forward algorithm; ``x`` [B, T, D], ``mask`` [B, T]."""
+    the forward algorithm; ``x`` [B, T, D], ``mask`` [B, T], ``inputs`` [B, T, M] (input-driven
+    transitions only)."""
     valid = _mask(x, mask)
     kind = model.transitions.kind
+    u = _clean_inputs(inputs, valid)
 
-    def one(xb, v):
+    def one(xb, v, ub):
         lik = jnp.where(v[:, None], dynamics_log_lik(params, xb), 0.0)
-        return forward_filter(params.log_init, transition_log_probs(params, kind, xb), lik, v)[0]
+        return forward_filter(params.log_init, transition_log_probs(params, kind, xb, ub), lik, v)[0]
 
-    return jax.vmap(one)(x, valid)
+    return jax.vmap(one)(x, valid, u)
 
 
 def draw_posterior_states(rng_key: jax.Array, guide: SLDSGuide, state: SLDSState) -> jax.Array:

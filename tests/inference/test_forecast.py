@@ -55,7 +55,7 @@ def make_params(rng, k, d, n=None, kind="recurrent", noise=0.3):
 
 
 def as_jax(p):
-    return SLDSParams(*(jnp.asarray(v) for v in p))
+    return jax.tree_util.tree_map(jnp.asarray, p)
 
 
 def observed_params(rng, k, d, kind):

@@ -295,3 +295,81 @@ def test_initialisation_finds_the_observation_noise_when_pca_keeps_every_directi
     state = jax.jit(SLDSGuide(model).init)(jax.random.PRNGKey(0), jnp.asarray(data["y_train"]))
     true_var = data["emission_var"][0]
     assert np.all(state.params.obs_var > 0.4 * true_var) and np.all(state.params.obs_var < 1.5 * true_var)
+
+
+def _input_driven_case(seed=0, num_sequences=40, num_steps=60):
+    """A two-state rotating rSLDS (D = 2) whose switch follows a +-1 input: W = (+1, -1), a contrast of
+    2 nats against a stickiness of 1 nat, no recurrence on x. Returns (true params, x [B, T, 2],
+    u [B, T, 1], z [B, T]). (A contrast of 6 makes switches against the input so rare, ~20 in the
+    2400 steps, that its estimate is off by 40 % from sampling alone.)"""
+    from navsds.models.slds import sample_step
+
+    def rot(a):
+        return np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+
+    p = SLDSParams(
+        log_init=jnp.log(jnp.array([0.5, 0.5])),
+        trans_logits=jnp.array([[1.0, 0.0], [0.0, 1.0]]),
+        R=jnp.zeros((2, 2)),
+        r=jnp.zeros(2),
+        init_mean=jnp.zeros((2, 2)),
+        init_cov=jnp.broadcast_to(jnp.eye(2), (2, 2, 2)),
+        A=jnp.asarray(np.stack([0.97 * rot(0.25), 0.97 * rot(-0.4)])),
+        b=jnp.array([[0.1, 0.0], [0.0, -0.1]]),
+        Q=jnp.broadcast_to(0.01 * jnp.eye(2), (2, 2, 2)),
+        C=jnp.eye(2),
+        d=jnp.zeros(2),
+        obs_var=jnp.ones(2),
+        W=jnp.array([[1.0], [-1.0]]),
+    )
+    rng = np.random.default_rng(seed)
+    flips = rng.random((num_sequences, num_steps)) < 0.1
+    u = np.where(np.cumsum(flips, axis=1) % 2 == 0, 1.0, -1.0)[..., None]
+    u = jnp.asarray(u * rng.choice([-1.0, 1.0], (num_sequences, 1, 1)))
+    key0, key_steps = jax.random.split(jax.random.PRNGKey(seed))
+    z0 = jax.random.bernoulli(key0, 0.5, (num_sequences,)).astype(int)
+    x0 = 2.0 * jax.random.normal(jax.random.fold_in(key0, 1), (num_sequences, 2))
+
+    def step(carry, inp):
+        key, u_t = inp
+        z, x = sample_step(key, p, "recurrent", *carry, u_t)
+        return (z, x), (z, x)
+
+    steps = (jax.random.split(key_steps, num_steps - 1), jnp.swapaxes(u[:, 1:], 0, 1))
+    _, (zs, xs) = jax.lax.scan(step, (z0, x0), steps)
+    x = jnp.concatenate([x0[:, None], jnp.swapaxes(xs, 0, 1)], axis=1)
+    z = jnp.concatenate([z0[:, None], jnp.swapaxes(zs, 0, 1)], axis=1)
+    return p, x, u, np.asarray(z)
+
+
+@pytest.mark.parametrize("observed", [True, False])
+def test_recovers_the_input_weights_of_an_input_driven_rslds(observed):
+    """Input-driven transitions fitted by exact EM (observed state) and by Laplace-EM (the state seen
+    through identity emissions with noise std 0.1): the states, the dynamics and the input weights'
+    contrast W_0 - W_1 (softmax logits are identified only up to a shift shared by the states)
+    come back, and a fit told nothing of the inputs explains the data worse."""
+    truth, x, u, z = _input_driven_case()
+    emissions = None if observed else GaussianEmissions(kind="identity", noise_var=0.01)
+    y = x if observed else x + 0.1 * jax.random.normal(jax.random.PRNGKey(5), x.shape)
+    fits = {}
+    for m in (1, 0):
+        model = SLDS(2, 2, transitions=Transitions("recurrent", input_dim=m), emissions=emissions)
+        kwargs = {"inputs": u} if m else {}
+        fits[m] = CAVI(model, SLDSGuide(model, init_restarts=2)).run(
+            jax.random.PRNGKey(1), 20, y, progress_bar=False, **kwargs
+        )
+    fit = fits[1]
+    p = jax.tree_util.tree_map(np.asarray, fit.state.params)
+    z_hat = np.asarray(jnp.argmax(fit.state.marginals, -1))
+    perm = [0, 1] if np.mean(z_hat == z) > 0.5 else [1, 0]  # true state k is fitted state perm[k]
+    assert np.mean(z_hat == np.asarray(perm)[z]) > 0.95
+    assert np.abs(p.A[perm] - np.asarray(truth.A)).max() < 0.05
+    contrast = p.W[perm[0], 0] - p.W[perm[1], 0]
+    # measured: 2.04 observed, 2.15 latent (true 2); the stickiness contrast 1.09 / 1.13 (true 1)
+    assert 1.6 < contrast < 2.5, contrast
+    assert np.abs(p.R).max() < 0.1  # no recurrence on x, and none found
+    log_p = p.trans_logits[perm][:, perm]
+    assert 0.7 < log_p[0, 0] - log_p[0, 1] < 1.4
+    # the inputs carry information the recurrence on x cannot: the input-free fit scores lower
+    # (measured: by 443 nats observed, 431 latent, over the 2400 steps)
+    assert fits[1].losses[-1] < fits[0].losses[-1] - 0.05 * z.size

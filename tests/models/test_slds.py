@@ -32,9 +32,11 @@ def _params_fn(model):
     return params
 
 
-def prior_draw(model, seed, num_sequences, num_steps):
+def prior_draw(model, seed, num_sequences, num_steps, inputs=None):
     """Parameter sites, assembled parameters and the sampled x [B, T, D] of one prior draw."""
-    s = Predictive(model, num_samples=1)(jax.random.PRNGKey(seed), num_sequences=num_sequences, num_steps=num_steps)
+    s = Predictive(model, num_samples=1)(
+        jax.random.PRNGKey(seed), num_sequences=num_sequences, num_steps=num_steps, inputs=inputs
+    )
     sites = {k: v[0] for k, v in s.items() if k not in (f"{model.name}/x", f"{model.name}/z", f"{model.name}/y")}
     p = handlers.substitute(handlers.seed(_params_fn(model), 0), data=sites)()
     return sites, p, s[f"{model.name}/x"][0].swapaxes(0, 1)
@@ -73,10 +75,53 @@ def test_observed_state_likelihood_is_exact(kind):
     )
 
 
-def _reference_logits(p, kind, x):
-    """[..., T-1, K, K] the transition logits straight from the definition (row i: z_{t-1} = i)."""
+@pytest.mark.parametrize("kind", ["recurrent", "recurrent_only"])
+def test_input_driven_likelihood_is_exact_and_is_the_models(kind):
+    """With inputs, the forward algorithm equals brute-force enumeration of z over the definition's
+    logits (W u_t in the switch into z_t), and numpyro's own enumeration of the model scores the same;
+    padded steps, whatever their inputs hold (NaN here), change nothing."""
+    model = SLDS(2, 2, emissions=None, transitions=Transitions(kind, input_dim=1))
+    u = jnp.asarray(np.random.default_rng(0).choice([-2.0, 2.0], size=(3, 5, 1)))
+    sites, p, x = prior_draw(model, 0, 3, 5, inputs=u)
+    exact = observed_log_likelihood(model, p, x, inputs=u)
+    paths = np.array(list(itertools.product(range(2), repeat=5)))
+    for b in range(3):
+        trans = _reference_log_probs(p, kind, x[b], u[b])
+        scores = p.log_init[paths[:, 0]] + dynamics_log_lik(p, x[b])[np.arange(5), paths].sum(1)
+        scores = scores + trans[np.arange(4), paths[:, :-1], paths[:, 1:]].sum(1)
+        np.testing.assert_allclose(exact[b], jax.scipy.special.logsumexp(scores), rtol=1e-12)
+    fixed = handlers.block(handlers.substitute(model, data=sites), hide=list(sites))
+    ld, _ = log_density(enum(config_enumerate(fixed), -2), (x,), {"inputs": u}, {})
+    np.testing.assert_allclose(ld, jnp.sum(exact), rtol=1e-10)
+    mask = jnp.broadcast_to(jnp.arange(8) < 5, (3, 8))
+    x_pad = jnp.concatenate([x, jnp.full((3, 3, 2), 7.0)], axis=1)
+    u_pad = jnp.concatenate([u, jnp.full((3, 3, 1), jnp.nan)], axis=1)
+    np.testing.assert_allclose(observed_log_likelihood(model, p, x_pad, mask, u_pad), exact, rtol=1e-12)
+    ld_pad, _ = log_density(enum(config_enumerate(fixed), -2), (x_pad, mask), {"inputs": u_pad}, {})
+    np.testing.assert_allclose(ld_pad, jnp.sum(exact), rtol=1e-10)
+
+
+@pytest.mark.parametrize("kind", ["recurrent", "recurrent_only"])
+def test_inputs_drive_the_sampled_switches_at_their_own_step(kind):
+    """W = (+5, -5) and u_t = +-2: the model's z_t follows u_t (not u_{t-1}) in every sampled step t >= 1
+    (a wrong switch has probability ~1e-9), with no recurrence or stickiness to blur it."""
+    model = SLDS(2, 1, emissions=None, transitions=Transitions(kind, input_dim=1))
+    u = jnp.asarray(np.random.default_rng(1).choice([-2.0, 2.0], size=(4, 30, 1)))
+    sites = {"slds/W": jnp.array([[5.0], [-5.0]]), "slds/R": jnp.zeros((2, 1)), "slds/r": jnp.zeros(2)}
+    if kind == "recurrent":
+        sites["slds/log_P"] = jnp.zeros((2, 2))
+    driven = handlers.substitute(model, data=sites)
+    z = Predictive(driven, num_samples=1)(jax.random.PRNGKey(0), num_sequences=4, num_steps=30, inputs=u)["slds/z"][0]
+    np.testing.assert_array_equal(z[1:].T, (u[:, 1:, 0] < 0).astype(int))
+
+
+def _reference_logits(p, kind, x, u=None):
+    """[..., T-1, K, K] the transition logits straight from the definition (row i: z_{t-1} = i); with
+    inputs u [..., T, M], the input u_t of step t drives the switch into z_t."""
     k = p.log_init.shape[0]
     rec = x[..., :-1, :] @ p.R.T + p.r
+    if u is not None:
+        rec = rec + u[..., 1:, :] @ p.W.T
     if kind == "stationary":
         return jnp.broadcast_to(p.trans_logits, (*rec.shape[:-1], k, k))
     if kind == "recurrent_only":
@@ -84,43 +129,62 @@ def _reference_logits(p, kind, x):
     return p.trans_logits + rec[..., None, :]
 
 
-def _reference_log_probs(p, kind, x):
-    return jax.nn.log_softmax(_reference_logits(p, kind, x), axis=-1)
+def _reference_log_probs(p, kind, x, u=None):
+    return jax.nn.log_softmax(_reference_logits(p, kind, x, u), axis=-1)
 
 
-@pytest.mark.parametrize("kind", ["stationary", "recurrent", "recurrent_only"])
-def test_fast_transition_terms_equal_the_definition(kind):
+@pytest.mark.parametrize(
+    ("kind", "num_inputs"),
+    [("stationary", 0), ("recurrent", 0), ("recurrent_only", 0), ("recurrent", 2), ("recurrent_only", 2)],
+)
+def test_fast_transition_terms_equal_the_definition(kind, num_inputs):
     """transition_log_probs / transition_normaliser / transition_log_lik (row and column sums and one
     normaliser per row, with a hand-written gradient) equal log_softmax of the full logits, in value
-    and gradient; transition_curvature is the negative block-diagonal Hessian in x."""
-    model = SLDS(3, 2, emissions=None, transitions=Transitions(kind))
+    and gradient; transition_curvature is the negative block-diagonal Hessian in x. With inputs, the
+    logits of z_t gain W u_t (u_t, not u_{t-1})."""
+    model = SLDS(3, 2, emissions=None, transitions=Transitions(kind, input_dim=num_inputs))
     p = prior_params(model, 1)
     p = p._replace(trans_logits=3.0 * jax.random.normal(jax.random.PRNGKey(2), (3, 3)))
     if kind != "stationary":
         p = p._replace(R=3.0 * jax.random.normal(jax.random.PRNGKey(3), (3, 2)), r=jnp.array([0.5, -1.0, 2.0]))
     x = jax.random.normal(jax.random.PRNGKey(4), (2, 6, 2))
     w = jax.random.uniform(jax.random.PRNGKey(5), (2, 5, 3, 3))
-    ref = _reference_log_probs(p, kind, x)
-    np.testing.assert_allclose(transition_log_probs(p, kind, x), ref, atol=1e-12)
+    u = None
+    if num_inputs:
+        assert p.W.shape == (3, num_inputs)
+        p = p._replace(W=2.0 * jax.random.normal(jax.random.PRNGKey(6), (3, num_inputs)))
+        u = jax.random.normal(jax.random.PRNGKey(7), (2, 6, num_inputs))
+        # the inputs matter, and at the step they belong to
+        shifted = jnp.concatenate([u[:, 1:], u[:, :1]], axis=1)
+        change = transition_log_probs(p, kind, x, u) - transition_log_probs(p, kind, x, shifted)
+        assert float(jnp.max(jnp.abs(change))) > 0.1
+    ref = _reference_log_probs(p, kind, x, u)
+    np.testing.assert_allclose(transition_log_probs(p, kind, x, u), ref, atol=1e-12)
     np.testing.assert_allclose(
-        transition_normaliser(p, kind, x), jax.scipy.special.logsumexp(_reference_logits(p, kind, x), -1), rtol=1e-12
+        transition_normaliser(p, kind, x, u),
+        jax.scipy.special.logsumexp(_reference_logits(p, kind, x, u), -1),
+        rtol=1e-12,
     )
-    np.testing.assert_allclose(transition_log_lik(p, kind, x, w), jnp.sum(w * ref, axis=(-3, -2, -1)), rtol=1e-12)
+    np.testing.assert_allclose(transition_log_lik(p, kind, x, w, u), jnp.sum(w * ref, axis=(-3, -2, -1)), rtol=1e-12)
+
+    def with_theta(theta):
+        return p._replace(trans_logits=theta[0], R=theta[1], r=theta[2], W=theta[3])
 
     def fast(theta, xx):
-        return jnp.sum(transition_log_lik(p._replace(trans_logits=theta[0], R=theta[1], r=theta[2]), kind, xx, w))
+        return jnp.sum(transition_log_lik(with_theta(theta), kind, xx, w, u))
 
     def slow(theta, xx):
-        return jnp.sum(w * _reference_log_probs(p._replace(trans_logits=theta[0], R=theta[1], r=theta[2]), kind, xx))
+        return jnp.sum(w * _reference_log_probs(with_theta(theta), kind, xx, u))
 
-    theta = (p.trans_logits, p.R, p.r)
+    theta = (p.trans_logits, p.R, p.r, p.W)
     for got, want in zip(jax.grad(fast, (0, 1))(theta, x), jax.grad(slow, (0, 1))(theta, x), strict=True):
         for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want), strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
-    one = lambda xx: jnp.sum(w[0] * _reference_log_probs(p, kind, xx))  # noqa: E731
+    u0 = None if u is None else u[0]
+    one = lambda xx: jnp.sum(w[0] * _reference_log_probs(p, kind, xx, u0))  # noqa: E731
     hess = -jax.jacrev(jax.jacrev(one))(x[0])  # [6, 2, 6, 2]
     blocks = jnp.stack([hess[t, :, t, :] for t in range(5)])
-    np.testing.assert_allclose(transition_curvature(p, kind, x[0], w[0]), blocks, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(transition_curvature(p, kind, x[0], w[0], u0), blocks, rtol=1e-10, atol=1e-12)
 
 
 def test_recurrent_normaliser_is_exact_for_wide_logits():
@@ -222,3 +286,27 @@ def test_bad_input_is_refused():
         guide.check_input(np.zeros((2, 5, 3)), mask)
     with pytest.raises(ValueError, match="features per step"):
         guide.check_input(np.zeros((2, 5, 4)))
+    # inputs: only for the recurrent kinds, of the data's shape, finite where the data are valid
+    with pytest.raises(ValueError, match="inputs drive the recurrent kinds only"):
+        Transitions("stationary", input_dim=1)
+    with pytest.raises(ValueError, match="input_dim must be a whole number"):
+        Transitions(input_dim=-1)
+    with pytest.raises(ValueError, match="inputs were given but the transitions take none"):
+        guide.check_input(np.zeros((2, 5, 3)), inputs=np.zeros((2, 5, 1)))
+    driven = SLDSGuide(SLDS(2, 2, 3, transitions=Transitions(input_dim=2)))
+    with pytest.raises(ValueError, match="take 2 inputs per step"):
+        driven.check_input(np.zeros((2, 5, 3)))
+    with pytest.raises(ValueError, match=r"inputs must be \[sequences, steps, inputs\] = \(2, 5, 2\), got \(2, 4, 2\)"):
+        driven.check_input(np.zeros((2, 5, 3)), inputs=np.zeros((2, 4, 2)))
+    u = np.zeros((2, 5, 2))
+    u[1, 3, 1] = np.inf
+    with pytest.raises(ValueError, match="inputs have a non-finite value in sequence 1 at step 3"):
+        driven.check_input(np.zeros((2, 5, 3)), inputs=u)
+    mask = np.ones((2, 5), bool)
+    mask[1, 3:] = False
+    driven.check_input(np.zeros((2, 5, 3)), mask, inputs=u)  # padding may hold anything
+    p = prior_params(driven.model, 0)
+    with pytest.raises(ValueError, match="input-driven transitions need inputs"):
+        transition_log_probs(p, "recurrent", jnp.zeros((5, 2)))
+    with pytest.raises(ValueError, match="inputs were given but the parameters have no input weights"):
+        transition_log_probs(prior_params(SLDS(2, 2, 3), 0), "recurrent", jnp.zeros((5, 2)), jnp.zeros((5, 2)))

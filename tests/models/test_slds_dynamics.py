@@ -97,7 +97,7 @@ def to_world(u: np.ndarray) -> np.ndarray:
 def stationary_by_power(params: SLDSParams, kind: str, u: jax.Array) -> jax.Array:
     """[N, K] the stationary distribution of the chain frozen at each u [N, 4], by matrix powers of
     the model's own transition probabilities (not the module's linear solve)."""
-    pj = SLDSParams(*map(jnp.asarray, params))
+    pj = jax.tree_util.tree_map(jnp.asarray, params)
     trans = jnp.exp(transition_log_probs(pj, kind, jnp.stack([u, u], 1))[:, 0])  # [N, K, K]
     return jnp.linalg.matrix_power(trans, 256)[:, 0]
 
@@ -109,7 +109,7 @@ def monte_carlo_step(params, kind, mean, chol, num, key, prev_mode=stationary_by
     x = mean + np.asarray(jax.random.normal(k_x, (num, 4))) @ chol.T
     u = jnp.asarray(to_model(x))
     z_prev = jax.random.categorical(k_z, jnp.log(prev_mode(params, kind, u)))
-    _, u_next = sample_step(k_step, SLDSParams(*map(jnp.asarray, params)), kind, z_prev, u)
+    _, u_next = sample_step(k_step, jax.tree_util.tree_map(jnp.asarray, params), kind, z_prev, u)
     return to_world(np.asarray(u_next))
 
 
