@@ -24,6 +24,11 @@ first C steps, then sample futures from the model.
 
 3. :func:`predict`: both, with futures aligned to the end of the context window (see ``gap``).
 
+Input-driven transitions (``Transitions(input_dim=M)``) need the inputs of every step they switch:
+the context's (``inputs`` [A, C, M] of :func:`context_posterior`, shifted with each agent's valid run)
+and the future's (:func:`predict` takes the window's ``inputs`` [A, C + H, M]; :func:`sample_futures`
+the rollout's, per agent from the step after its posterior's).
+
 Masks (``mask`` [A, C], True = valid) are for agents that appear late or vanish early inside the
 context window: each agent's valid steps are shifted to the front (a track starts at its first valid
 step, as the model's t = 0), the posterior is at its last valid step c_a, and :func:`predict`
@@ -48,7 +53,14 @@ import numpy as np
 
 from navsds.inference.guides.slds import SLDSGuide
 from navsds.inference.hmm import forward_filter
-from navsds.models.slds import SLDS, SLDSParams, dynamics_log_lik, sample_step, transition_log_probs
+from navsds.models.slds import (
+    SLDS,
+    SLDSParams,
+    check_inputs,
+    dynamics_log_lik,
+    sample_step,
+    transition_log_probs,
+)
 
 
 class ContextPosterior(NamedTuple):
@@ -72,6 +84,7 @@ class _Context(NamedTuple):
     valid: np.ndarray  # [A, C] bool, a prefix per agent
     last: np.ndarray  # [A] index of the last valid step in ``obs``
     gap: np.ndarray  # [A] window steps after the agent's last valid step: C - 1 - (its last valid index)
+    inputs: np.ndarray | None = None  # [A, C, M] shifted as ``obs`` (input-driven transitions), zeros at invalid
 
 
 # --- checks ---------------------------------------------------------------------------------------
@@ -106,11 +119,6 @@ def _check_params(model: SLDS, params: SLDSParams) -> None:
         obs_var=(n,),
         W=(k, model.transitions.input_dim) if model.transitions.input_dim else None,
     )
-    if model.transitions.input_dim:
-        raise ValueError(
-            "forecasting input-driven transitions is not supported: the futures would need the inputs of every "
-            "future step"
-        )
     for field, shape, value in zip(SLDSParams._fields, want, params, strict=True):
         if shape is None and value is None:
             continue
@@ -124,9 +132,10 @@ def _is_concrete(*arrays) -> bool:
     return not any(isinstance(a, jax.core.Tracer) for a in arrays)
 
 
-def _prepare_context(model: SLDS, context, mask) -> _Context:
-    """Checks ``context`` [A, C, N] and ``mask`` [A, C]; shifts each agent's valid run to the front."""
-    if isinstance(context, jax.core.Tracer) or isinstance(mask, jax.core.Tracer):
+def _prepare_context(model: SLDS, context, mask, inputs=None) -> _Context:
+    """Checks ``context`` [A, C, N], ``mask`` [A, C] and ``inputs`` [A, C, M] (input-driven transitions);
+    shifts each agent's valid run to the front."""
+    if any(isinstance(a, jax.core.Tracer) for a in (context, mask, inputs)):
         raise ValueError("context_posterior checks its inputs on the host: pass concrete arrays, not tracers")
     obs = np.asarray(context)
     n = model.obs_dim
@@ -166,36 +175,43 @@ def _prepare_context(model: SLDS, context, mask) -> _Context:
     shifted_valid = steps[None, :] < lengths[:, None]
     shifted = np.take_along_axis(obs, src[..., None], axis=1)
     shifted = np.where(shifted_valid[..., None], shifted, 0.0).astype(obs.dtype if obs.dtype.kind == "f" else float)
+    check_inputs(inputs, valid, model.transitions.input_dim, (num_agents, num_steps), "context")
+    shifted_inputs = None
+    if inputs is not None:
+        shifted_inputs = np.take_along_axis(np.asarray(inputs, dtype=float), src[..., None], axis=1)
+        shifted_inputs = np.where(shifted_valid[..., None], shifted_inputs, 0.0)
     if num_steps == 1:
         # the model's densities of a one-step sequence have zero-size transition arrays that numpyro
         # cannot take; a masked trailing step changes nothing (masked steps are skipped exactly)
         shifted = np.concatenate([shifted, np.zeros_like(shifted)], axis=1)
         shifted_valid = np.concatenate([shifted_valid, np.zeros_like(shifted_valid)], axis=1)
-    return _Context(shifted, shifted_valid, lengths - 1, num_steps - 1 - last)
+        if shifted_inputs is not None:
+            shifted_inputs = np.concatenate([shifted_inputs, np.zeros_like(shifted_inputs)], axis=1)
+    return _Context(shifted, shifted_valid, lengths - 1, num_steps - 1 - last, shifted_inputs)
 
 
 # --- the posterior at the end of the context ------------------------------------------------------
 
 
 @partial(jax.jit, static_argnames=("model",))
-def _observed_posterior(model: SLDS, params: SLDSParams, x: jax.Array, valid: jax.Array, last: jax.Array):
+def _observed_posterior(model: SLDS, params: SLDSParams, x: jax.Array, valid: jax.Array, last: jax.Array, u=None):
     kind = model.transitions.kind
 
-    def one(xa, va, la):
+    def one(xa, va, la, ua):
         lik = jnp.where(va[:, None], dynamics_log_lik(params, xa), 0.0)
         # trailing padding: the filter carries its belief unchanged, so the last row is at the last valid step
-        _, log_filtered = forward_filter(params.log_init, transition_log_probs(params, kind, xa), lik, va)
+        _, log_filtered = forward_filter(params.log_init, transition_log_probs(params, kind, xa, ua), lik, va)
         return jnp.exp(log_filtered[-1]), xa[la]
 
-    z_probs, x_last = jax.vmap(one)(x, valid, last)
+    z_probs, x_last = jax.vmap(one)(x, valid, last, u)
     d = model.latent_dim
     return ContextPosterior(z_probs, x_last, jnp.zeros((*x_last.shape, d), x_last.dtype))
 
 
 @partial(jax.jit, static_argnames=("guide", "num_sweeps"))
-def _latent_posterior(guide: SLDSGuide, params, y, valid, last, rng_key, num_sweeps: int):
-    state = guide.init_from_params(rng_key, params, y, valid)
-    state = jax.lax.fori_loop(0, num_sweeps, lambda _, s: guide.update(s, y, valid), state)
+def _latent_posterior(guide: SLDSGuide, params, y, valid, last, rng_key, num_sweeps: int, u=None):
+    state = guide.init_from_params(rng_key, params, y, valid, u)
+    state = jax.lax.fori_loop(0, num_sweeps, lambda _, s: guide.update(s, y, valid, u), state)
     agents = jnp.arange(y.shape[0])
     return ContextPosterior(state.marginals[agents, last], state.x_mean[agents, last], state.x_cov[agents, last])
 
@@ -203,13 +219,14 @@ def _latent_posterior(guide: SLDSGuide, params, y, valid, last, rng_key, num_swe
 def _posterior(guide: SLDSGuide, params: SLDSParams, ctx: _Context, rng_key, num_sweeps: int) -> ContextPosterior:
     model = guide.model
     obs, valid, last = jnp.asarray(ctx.obs), jnp.asarray(ctx.valid), jnp.asarray(ctx.last)
+    u = None if ctx.inputs is None else jnp.asarray(ctx.inputs, obs.dtype)
     if model.observed_state:
-        return _observed_posterior(model, params, obs, valid, last)
+        return _observed_posterior(model, params, obs, valid, last, u)
     if rng_key is None:
         rng_key = jax.random.PRNGKey(0)
     # E-steps only: prediction never refits the parameters on the context
     e_steps = guide if guide.fixed_params else dataclasses.replace(guide, fixed_params=True)
-    return _latent_posterior(e_steps, params, obs, valid, last, rng_key, num_sweeps)
+    return _latent_posterior(e_steps, params, obs, valid, last, rng_key, num_sweeps, u)
 
 
 def context_posterior(
@@ -219,6 +236,7 @@ def context_posterior(
     mask: jax.Array | None = None,
     rng_key: jax.Array | None = None,
     num_sweeps: int = 5,
+    inputs: jax.Array | None = None,
 ) -> ContextPosterior:
     """The belief over (z_C, x_C) after each agent's context (see the module docstring).
 
@@ -230,6 +248,7 @@ def context_posterior(
         mask: [A, C] valid flags (default all valid); the posterior is at each agent's last valid step.
         rng_key: key of the guide's Monte Carlo draws (latent recurrent models; default PRNGKey(0)).
         num_sweeps: E-step sweeps of the guide (latent model; the observed-state filter is exact).
+        inputs: [A, C, M] the context steps' inputs (input-driven transitions only).
 
     Returns:
         :class:`ContextPosterior` with z_probs [A, K], x_mean [A, D], x_cov [A, D, D].
@@ -237,7 +256,7 @@ def context_posterior(
     model = guide.model
     num_sweeps = _positive_int(num_sweeps, "num_sweeps")
     _check_params(model, params)
-    return _posterior(guide, params, _prepare_context(model, context, mask), rng_key, num_sweeps)
+    return _posterior(guide, params, _prepare_context(model, context, mask, inputs), rng_key, num_sweeps)
 
 
 # --- futures --------------------------------------------------------------------------------------
@@ -249,7 +268,18 @@ def _flat(sampler, key, shape, dtype):
 
 @partial(jax.jit, static_argnames=("model", "horizon", "num_samples", "observation_noise", "max_gap"))
 def _sample(
-    rng_key, model: SLDS, params, z_probs, x_mean, x_cov, gap, horizon: int, num_samples, observation_noise, max_gap
+    rng_key,
+    model: SLDS,
+    params,
+    z_probs,
+    x_mean,
+    x_cov,
+    gap,
+    horizon: int,
+    num_samples,
+    observation_noise,
+    max_gap,
+    inputs=None,
 ):
     # every draw is batched over [A, S] from one key per step (a vmap over per-agent keys gives the
     # same distribution, but a vmapped threefry compiles for seconds per call site), and flat
@@ -270,9 +300,10 @@ def _sample(
     )
     obs_sd = jnp.sqrt(params.obs_var)
 
-    def step(carry, key_t):
+    def step(carry, step_data):
+        key_t, u_t = step_data  # u_t [A, M] or None: every sample of an agent sees its input
         k_dyn, k_obs = jax.random.split(key_t)
-        z, x = sample_step(k_dyn, params, kind, *carry)
+        z, x = sample_step(k_dyn, params, kind, *carry, None if u_t is None else u_t[:, None, :])
         if model.observed_state:
             y = x
         else:
@@ -281,7 +312,8 @@ def _sample(
                 y = y + obs_sd * _flat(jax.random.normal, k_obs, y.shape, y.dtype)
         return (z, x), y
 
-    _, ys = jax.lax.scan(step, (z0, x0), jax.random.split(k_steps, max_gap + horizon))  # [G + H, A, S, N]
+    u_steps = None if inputs is None else jnp.swapaxes(inputs, 0, 1)  # [G + H, A, M]
+    _, ys = jax.lax.scan(step, (z0, x0), (jax.random.split(k_steps, max_gap + horizon), u_steps))  # [G + H, A, S, N]
     if max_gap:
         # agent a's future starts gap[a] steps into the rollout
         idx = gap[None, :] + jnp.arange(horizon)[:, None]  # [H, A]
@@ -298,6 +330,7 @@ def sample_futures(
     num_samples: int = 300,
     observation_noise: bool = True,
     gap: jax.Array | None = None,
+    inputs: jax.Array | None = None,
 ) -> jax.Array:
     """Futures from the model given the context belief (see the module docstring).
 
@@ -312,6 +345,9 @@ def sample_futures(
             future, propagated through the model but not returned (an agent whose context ends early):
             ``C - 1 - (the agent's last valid context step)`` aligns every agent's futures with window
             steps C..C+H-1, as :func:`predict` does. Its maximum is a static length: one compile per value.
+        inputs: [A, max(gap) + H, M] (input-driven transitions only): row j holds agent a's input at the
+            j-th step after its posterior's step, the step whose switch it drives (rows past
+            ``gap[a] + H`` are propagated but not returned).
 
     Returns:
         [A, S, H, N] sampled y_{C+1..C+H} (x for the observed-state model).
@@ -346,8 +382,25 @@ def sample_futures(
         if g.shape != (num_agents,) or g.dtype.kind not in "iu" or (g < 0).any():
             raise ValueError(f"gap must be [agents] = ({num_agents},) non-negative ints, got {g.shape} {g.dtype}")
         gap_arr, max_gap = jnp.asarray(g), int(g.max())
+    u = None
+    if inputs is not None or model.transitions.input_dim:
+        if isinstance(inputs, jax.core.Tracer):
+            raise ValueError("sample_futures checks the inputs on the host: pass concrete arrays, not tracers")
+        check_inputs(inputs, None, model.transitions.input_dim, (num_agents, max_gap + horizon), "future")
+        u = jnp.asarray(inputs, x_mean.dtype)
     return _sample(
-        rng_key, model, params, z_probs, x_mean, x_cov, gap_arr, horizon, num_samples, bool(observation_noise), max_gap
+        rng_key,
+        model,
+        params,
+        z_probs,
+        x_mean,
+        x_cov,
+        gap_arr,
+        horizon,
+        num_samples,
+        bool(observation_noise),
+        max_gap,
+        u,
     )
 
 
@@ -360,19 +413,39 @@ def predict(
     num_samples: int = 300,
     mask: jax.Array | None = None,
     num_sweeps: int = 5,
+    inputs: jax.Array | None = None,
 ) -> jax.Array:
     """:func:`context_posterior` then :func:`sample_futures`: [A, S, H, N] sampled y (x for the
     observed-state model) at window steps C..C+H-1 (0-based; y_{C+1..C+H} in 1-based steps) for
     every agent, including those whose valid context ends before step C - 1 (propagated through
-    the rest of the window)."""
+    the rest of the window). ``inputs`` [A, C + H, M] (input-driven transitions only): the inputs of
+    the window's steps, the context's and the future's (known in advance: planned actions, signals)."""
     horizon = _positive_int(horizon, "horizon")
     num_samples = _positive_int(num_samples, "num_samples")
     num_sweeps = _positive_int(num_sweeps, "num_sweeps")
-    _check_params(guide.model, params)
-    ctx = _prepare_context(guide.model, context, mask)
+    model = guide.model
+    _check_params(model, params)
+    context_steps = np.shape(context)[1] if np.ndim(context) == 3 else 0
+    window = None
+    if inputs is not None:
+        if not model.transitions.input_dim:
+            raise ValueError("predict: inputs were given but the transitions take none (Transitions(input_dim=0))")
+        if isinstance(inputs, jax.core.Tracer):
+            raise ValueError("predict checks the inputs on the host: pass concrete arrays, not tracers")
+        window = np.asarray(inputs, dtype=float)
+        want = (np.shape(context)[0], context_steps + horizon, model.transitions.input_dim)
+        if window.shape != want:
+            raise ValueError(f"inputs must be [agents, C + H, inputs] = {want}, got {window.shape}")
+    ctx = _prepare_context(model, context, mask, None if window is None else window[:, :context_steps])
     k_post, k_future = jax.random.split(rng_key)
     posterior = _posterior(guide, params, ctx, k_post, num_sweeps)
-    return sample_futures(k_future, guide.model, params, posterior, horizon, num_samples, gap=ctx.gap)
+    future = None
+    if window is not None:
+        # agent a's posterior is at window step C - 1 - gap[a]; rollout step j drives window step
+        # C - gap[a] + j (steps past the window are propagated, never returned: any input will do)
+        steps = context_steps - ctx.gap[:, None] + np.arange(int(ctx.gap.max()) + horizon)[None, :]
+        future = np.take_along_axis(window, np.minimum(steps, window.shape[1] - 1)[..., None], axis=1)
+    return sample_futures(k_future, model, params, posterior, horizon, num_samples, gap=ctx.gap, inputs=future)
 
 
 __all__ = ["ContextPosterior", "context_posterior", "predict", "sample_futures"]

@@ -12,7 +12,8 @@ One sweep, per sequence (all vmapped over the batch):
    block-diagonal softmax curvature), so each step is a block-tridiagonal Cholesky solve (the shape of
    a Kalman smoother), and each step keeps the best of three step lengths (1, 1/2, 1/4) per sequence;
 3. closed-form M-step (MAP under the conjugate priors) of the initial state, dynamics, emissions and
-   stationary transitions; L-BFGS on the recurrence weights (log_P, R, r) with the same draws.
+   stationary transitions; L-BFGS on the recurrence weights (log_P, R, r, and the input weights W of
+   input-driven transitions) with the same draws.
 
 ELBO = E_q[log p(y, x, z | θ)] + H[q(z)] + H[q(x)] + log p(θ), exact except for the expected softmax
 normaliser, which is a ``num_samples``-draw Monte Carlo average (unbiased for that term; the draws

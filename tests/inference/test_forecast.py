@@ -63,18 +63,21 @@ def observed_params(rng, k, d, kind):
     return p._replace(C=np.eye(d), d=np.zeros(d), obs_var=np.ones(d))
 
 
-def np_logits(p, kind, z_prev, x_prev):
-    """Transition logits of z_t | z_{t-1} = z_prev, x_{t-1} = x_prev, written out independently."""
+def np_logits(p, kind, z_prev, x_prev, u_now=None):
+    """Transition logits of z_t | z_{t-1} = z_prev, x_{t-1} = x_prev (and the input u_t), written out
+    independently."""
     logits = np.zeros(len(p.r))
     if kind != "recurrent_only":
         logits = logits + p.trans_logits[z_prev]
     if kind != "stationary":
         logits = logits + p.R @ x_prev + p.r
+    if u_now is not None:
+        logits = logits + p.W @ u_now
     return logits - logsumexp(logits)
 
 
-def brute_force_last(p, kind, x):
-    """p(z_{T-1} | x_{0..T-1}) of the observed-state model by enumerating every z path."""
+def brute_force_last(p, kind, x, u=None):
+    """p(z_{T-1} | x_{0..T-1}) of the observed-state model by enumerating every z path (inputs u [T, M])."""
     k, t_len = len(p.log_init), len(x)
     init = np.array([multivariate_normal(p.init_mean[j], p.init_cov[j]).logpdf(x[0]) for j in range(k)])
     dyn = np.array(
@@ -87,7 +90,7 @@ def brute_force_last(p, kind, x):
     for path in itertools.product(range(k), repeat=t_len):
         s = p.log_init[path[0]] + init[path[0]]
         for t in range(1, t_len):
-            s += np_logits(p, kind, path[t - 1], x[t - 1])[path[t]] + dyn[t - 1, path[t]]
+            s += np_logits(p, kind, path[t - 1], x[t - 1], None if u is None else u[t])[path[t]] + dyn[t - 1, path[t]]
         scores[path[-1]] = np.logaddexp(scores[path[-1]], s)
     return np.exp(scores - logsumexp(scores))
 
@@ -147,6 +150,73 @@ def test_observed_state_posterior_is_exact(kind):
             [multivariate_normal(p.init_mean[j], p.init_cov[j]).logpdf(x[a, 0]) for j in range(k)]
         )
         np.testing.assert_allclose(post1.z_probs[a], np.exp(w - logsumexp(w)), atol=1e-10, rtol=0)
+
+
+@pytest.mark.parametrize("kind", ["recurrent", "recurrent_only"])
+def test_input_driven_posterior_is_exact_with_each_agents_inputs_shifted_with_its_context(kind):
+    rng = np.random.default_rng(2)
+    k, d, c = 3, 2, 4
+    p = observed_params(rng, k, d, kind)._replace(W=2.0 * rng.normal(size=(k, 1)))
+    guide = SLDSGuide(SLDS(k, d, emissions=None, transitions=Transitions(kind, input_dim=1)))
+    x = rng.normal(size=(3, c, d))
+    u = rng.choice([-1.5, 1.5], size=(3, c, 1))
+    mask = np.array([[1, 1, 1, 1], [1, 1, 1, 0], [0, 1, 1, 1]], bool)
+    context = np.where(mask[..., None], x, np.nan)
+    inputs = np.where(mask[..., None], u, np.nan)  # padded steps' inputs are never read
+    post = context_posterior(guide, as_jax(p), jnp.asarray(context), jnp.asarray(mask), inputs=jnp.asarray(inputs))
+    effect = 0.0
+    for a in range(3):
+        exact = brute_force_last(p, kind, x[a][mask[a]], u[a][mask[a]])
+        np.testing.assert_allclose(post.z_probs[a], exact, atol=1e-10, rtol=0)
+        effect = max(effect, np.abs(exact - brute_force_last(p, kind, x[a][mask[a]], -u[a][mask[a]])).max())
+    assert effect > 0.05  # the inputs matter here: flipping them moves some agent's posterior
+    with pytest.raises(ValueError, match="take 1 inputs per step"):
+        context_posterior(guide, as_jax(p), jnp.asarray(context), jnp.asarray(mask))
+
+
+def test_input_driven_futures_switch_with_the_future_inputs_step_by_step():
+    """Two 1-D states stepping +1 and -1 (noise sd 0.01), switched by W = (+5, -5) on u = +-2 with no
+    other term: every sampled future step moves the way its own window step's input says, for agents
+    whose context ends at the window's end and for one whose context ends two steps early (its futures
+    are propagated through the gap with the gap steps' inputs)."""
+    k, c, h = 2, 3, 6
+    p = SLDSParams(
+        log_init=jnp.log(jnp.array([0.5, 0.5])),
+        trans_logits=jnp.zeros((k, k)),
+        R=jnp.zeros((k, 1)),
+        r=jnp.zeros(k),
+        init_mean=jnp.zeros((k, 1)),
+        init_cov=jnp.ones((k, 1, 1)),
+        A=jnp.ones((k, 1, 1)),
+        b=jnp.array([[1.0], [-1.0]]),
+        Q=jnp.full((k, 1, 1), 1e-4),
+        C=jnp.eye(1),
+        d=jnp.zeros(1),
+        obs_var=jnp.ones(1),
+        W=jnp.array([[5.0], [-5.0]]),
+    )
+    guide = SLDSGuide(SLDS(k, 1, emissions=None, transitions=Transitions("recurrent", input_dim=1)))
+    rng = np.random.default_rng(3)
+    u = rng.choice([-2.0, 2.0], size=(3, c + h, 1))
+    u[:, c:c + 2, 0] = [[2.0, -2.0], [-2.0, 2.0], [2.0, -2.0]]  # both signs early in every future
+    context = np.cumsum(np.where(u[:, :c] > 0, 1.0, -1.0), axis=1)
+    mask = np.array([[1, 1, 1], [1, 1, 1], [1, 0, 0]], bool)  # agent 2: a gap of 2 steps
+    futures = np.asarray(
+        predict(jax.random.PRNGKey(0), guide, p, context, h, num_samples=50, mask=mask, inputs=jnp.asarray(u))
+    )[..., 0]  # [A, S, H]
+    last = np.where(mask[:, -1], context[:, -1, 0], np.nan)
+    steps = np.diff(np.concatenate([np.broadcast_to(last[:, None, None], (3, 50, 1)), futures], axis=2), axis=2)
+    want = np.where(u[:, c:, 0] > 0, 1.0, -1.0)  # [A, H]
+    np.testing.assert_allclose(steps[:2], np.broadcast_to(want[:2, None], (2, 50, h)), atol=0.1)
+    np.testing.assert_allclose(steps[2, :, 1:], np.broadcast_to(want[2, None, 1:], (50, h - 1)), atol=0.1)
+    # agent 2's first returned step sits 3 window steps after its last observed one: the gap's inputs
+    moved = futures[2, :, 0] - context[2, 0, 0]
+    np.testing.assert_allclose(moved, np.where(u[2, 1:c + 1, 0] > 0, 1.0, -1.0).sum(), atol=0.2)
+    with pytest.raises(ValueError, match=r"inputs must be \[agents, C \+ H, inputs\]"):
+        predict(jax.random.PRNGKey(0), guide, p, context, h, mask=mask, inputs=jnp.asarray(u[:, :-1]))
+    with pytest.raises(ValueError, match="inputs were given but the transitions take none"):
+        plain = SLDSGuide(SLDS(k, 1, emissions=None, transitions=Transitions("recurrent")))
+        predict(jax.random.PRNGKey(0), plain, p._replace(W=None), context, h, inputs=jnp.asarray(u))
 
 
 def test_latent_posterior_padding_matches_unpadded():
