@@ -67,13 +67,12 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-import numpyro
-from numpyro import handlers
 
 from navsds.evaluation.compare import ModelSpec, register_model
 from navsds.evaluation.experiments.table1 import Table1Config, split_agents
 from navsds.evaluation.predictors import TrajectorySet, kinematic_state
-from navsds.inference.guides.slds import SLDSGuide, observed_log_likelihood
+from navsds.inference.collapsed import CollapsedSLDS
+from navsds.inference.guides.slds import SLDSGuide
 from navsds.inference.hmm import forward_filter
 from navsds.models.slds import (
     SLDS,
@@ -97,47 +96,18 @@ NAME = "rslds"
 
 
 @dataclass(frozen=True)
-class MarginalARHMM:
-    """The observed-state SLDS ``slds`` with z summed out: its parameter sites (the SLDS's own names
-    and priors), then one factor ``<name>/log_lik`` = Σ_b log p(x_b | θ) by the forward algorithm.
+class MarginalARHMM(CollapsedSLDS):
+    """The observed-state SLDS ``slds`` with z summed out (:class:`~navsds.inference.collapsed.CollapsedSLDS`
+    of an ARHMM): its parameter sites (the SLDS's own names and priors), then one factor
+    ``<name>/log_lik`` = Σ_b log p(x_b | θ) by the forward algorithm.
 
     Called as ``model(obs, mask)``: ``obs`` [B, T, D] the states, ``mask`` [B, T] bool (True = valid;
     trailing padding only) or None. Its log joint equals the SLDS's log p(x, θ) with z enumerated.
     """
 
-    slds: SLDS
-
     def __post_init__(self) -> None:
         if not isinstance(self.slds, SLDS) or not self.slds.observed_state:
             raise ValueError("slds must be an observed-state SLDS (emissions=None): the ARHMM over the measured state")
-
-    @property
-    def name(self) -> str:
-        return self.slds.name
-
-    def _prior(self) -> SLDSParams:
-        with handlers.scope(prefix=self.name, divider="/"):
-            return self.slds.sample_params()
-
-    def params(self, values: Mapping[str, jax.Array]) -> SLDSParams:
-        """The point parameters (:class:`SLDSParams`) of one set of site values (full site names)."""
-        # block: assembling parameters must not emit sites into a trace around it
-        with handlers.block():
-            return handlers.substitute(handlers.seed(self._prior, 0), data=dict(values))()
-
-    def log_likelihood(self, params: SLDSParams, obs: jax.Array, mask: jax.Array | None = None) -> jax.Array:
-        """[B] log p(x_b | params) with z summed out
-        (:func:`~navsds.inference.guides.slds.observed_log_likelihood`)."""
-        # jitted: numpyro runs the model eagerly once to set up SVI and NUTS, and an eager forward
-        # algorithm compiles op by op (~20 s on 2 CPU cores); inside another jit this one is inlined
-        return _jitted_log_likelihood(self.slds, params, obs, mask)
-
-    def __call__(self, obs: jax.Array, mask: jax.Array | None = None) -> None:
-        p = self._prior()
-        numpyro.factor(f"{self.name}/log_lik", jnp.sum(self.log_likelihood(p, obs, mask)))
-
-
-_jitted_log_likelihood = jax.jit(observed_log_likelihood, static_argnums=0)
 
 
 def _sequences(data: Any, what: str, dim: int | None) -> tuple[jax.Array, jax.Array]:

@@ -25,7 +25,8 @@ has exactly the likelihood of the unpadded one. Time runs in ``numpyro.contrib.c
 and z carries ``infer={"enumerate": "parallel"}``. Sum z out with ``numpyro.contrib.funsor.log_density``
 under ``enum`` (tested against brute force): numpyro 0.22's ``TraceEnum_ELBO`` silently returns a
 wrong value for enumerated sites inside ``scan`` (it never eliminates the Markov time dimension;
--27.74 against the exact -23.96 on a 3-step HMM), so SVI over this model waits for a fix.
+-27.74 against the exact -23.96 on a 3-step HMM), so SVI runs on the same joint with z summed out by
+the forward algorithm instead (:class:`~navsds.inference.collapsed.CollapsedSLDS`).
 
 The pure functions :func:`transition_log_probs`, :func:`dynamics_log_lik` and
 :func:`emission_log_lik` give the model's log densities of one sequence at point parameters
