@@ -552,6 +552,22 @@ def transition_log_probs(
     return params.trans_logits + rec[..., None, :] - _row_normaliser(params.trans_logits, rec)[..., :, None]
 
 
+def mean_transition_log_probs(
+    params: SLDSParams, kind: TransitionKind, xs: jax.Array, inputs: jax.Array | None = None
+) -> jax.Array:
+    """[..., T-1, K, K] the average over draws ``xs`` [..., S, T, D] of :func:`transition_log_probs`
+    (inputs [..., T, M] shared by the draws), without forming its [S, T-1, K, K] array: the log
+    probability is linear in the draw's recurrence logits and row normaliser, so their averages
+    over the draws ([T-1, K] each) give the average exactly (up to rounding)."""
+    if kind == "stationary":
+        return transition_log_probs(params, kind, xs[..., 0, :, :], inputs)
+    u = None if inputs is None else inputs[..., None, :, :]
+    rec = jnp.mean(_recurrence(params, xs[..., :-1, :], _step_drive(params, u)), axis=-3)  # [..., T-1, K]
+    norm = jnp.mean(transition_normaliser(params, kind, xs, u), axis=-3)  # [..., T-1, K]
+    logits = rec[..., None, :] - norm[..., :, None]
+    return logits if kind == "recurrent_only" else params.trans_logits + logits
+
+
 def transition_normaliser(
     params: SLDSParams, kind: TransitionKind, x: jax.Array, inputs: jax.Array | None = None
 ) -> jax.Array:

@@ -55,6 +55,7 @@ from navsds.models.slds import (
     check_sequences,
     dynamics_log_lik,
     emission_log_lik,
+    mean_transition_log_probs,
     polar_factor,
     transition_curvature,
     transition_log_lik,
@@ -199,7 +200,7 @@ class SLDSGuide:
     def _trans_terms(self, params: SLDSParams, xs: jax.Array, u: jax.Array | None) -> jax.Array:
         """[T-1, K, K] Monte Carlo E_q[log p(z_t | z_{t-1}, x_{t-1}, u_t)] over draws xs [S, T, D]
         (inputs u [T, M] or None)."""
-        return jnp.mean(transition_log_probs(params, self.model.transitions.kind, xs, u), axis=0)
+        return mean_transition_log_probs(params, self.model.transitions.kind, xs, u)
 
     def _zstep(self, params, mean, cov, cross, xs, valid, u):
         """q(z) for one sequence: (marginals, pairwise, entropy)."""
