@@ -6,7 +6,11 @@ Conventions (one sequence of T steps, K states):
 - ``log_init`` [K]: log p(z_0), normalised or not (the forward algorithm returns the log of the
   total mass either way).
 - ``log_trans`` [T-1, K, K] or [K, K]: ``log_trans[t, i, j]`` = log p(z_{t+1} = j | z_t = i), one
-  matrix per transition (time-varying, as in recurrent SLDS) or one shared matrix.
+  matrix per transition (time-varying, as in recurrent SLDS) or one shared matrix; or, for
+  :func:`forward_backward` and :func:`expected_potential`, a :class:`FactoredTransitions`
+  ``shared[i, j] + col[t, j] + row[t, i]`` (the recurrent SLDS's form), which they use without
+  forming the [T-1, K, K] array: one shared K x K exponential, and per step K exponentials and a
+  K x K matrix product instead of K^2 exponentials.
 - ``log_lik`` [T, K]: log p(obs_t | z_t = k), any per-step log potential.
 - ``mask`` [T] bool (default all valid): padded steps of a ragged batch. A masked step contributes
   nothing: its likelihood and the transition into it are skipped, so a padded sequence gives the
@@ -41,6 +45,24 @@ class HMMPosterior(NamedTuple):
     marginals: jax.Array
     pairwise: jax.Array
     log_filtered: jax.Array
+
+
+class FactoredTransitions(NamedTuple):
+    """Per-step log transition matrices ``shared[i, j] + col[t, j] + row[t, i]``.
+
+    Attributes:
+        shared: [K, K] the part shared by every step (e.g. the rSLDS's log_P).
+        col: [T-1, K] a term of the next state j (e.g. R x_t + r).
+        row: [T-1, K] a term of the current state i (e.g. minus the row's log normaliser).
+    """
+
+    shared: jax.Array
+    col: jax.Array
+    row: jax.Array
+
+    def dense(self) -> jax.Array:
+        """[T-1, K, K] the matrices themselves."""
+        return self.shared + self.col[:, None, :] + self.row[:, :, None]
 
 
 def _trans_at(log_trans: jax.Array, num_steps: int) -> jax.Array:
@@ -85,11 +107,67 @@ def forward_filter(
     return total, jnp.concatenate([alpha0[None], alphas], axis=0)
 
 
+def _log_matvec(v: jax.Array, exp_m: jax.Array, shift: jax.Array) -> jax.Array:
+    """log(exp(v) @ M) for ``exp_m`` = exp(log M - shift[None, :]) (column shifts ``shift`` [K]): one
+    K-vector of exponentials and a product, not K^2 exponentials. Exact up to rounding unless a
+    whole column of log M sits ~700 nats (float64; ~87 in float32) below its maximum where v has
+    its mass."""
+    m = jnp.max(v)
+    return m + jnp.log(jnp.exp(v - m) @ exp_m) + shift
+
+
+def _forward_backward_factored(
+    log_init: jax.Array, trans: FactoredTransitions, log_lik: jax.Array, valid: jax.Array
+) -> HMMPosterior:
+    """:func:`forward_backward` for :class:`FactoredTransitions` (the same recursions and masking)."""
+    shared = trans.shared
+    col_max, row_max = jnp.max(shared, axis=0), jnp.max(shared, axis=1)
+    e_col = jnp.exp(shared - col_max[None, :])  # forward: columns shifted
+    e_row_t = jnp.exp(shared - row_max[:, None]).T  # backward: rows shifted, transposed for the product
+    first = log_init + jnp.where(valid[0], log_lik[0], 0.0)
+    c0 = jnp.where(valid[0], logsumexp(first), 0.0)
+    alpha0 = first - logsumexp(first)
+    lik = jnp.where(valid[:, None], log_lik, 0.0)
+
+    def forward(carry, inputs):
+        alpha, total = carry
+        col_t, row_t, lik_t, valid_t = inputs
+        new = _log_matvec(alpha + row_t, e_col, col_max) + col_t + lik_t
+        c = logsumexp(new)
+        alpha = jnp.where(valid_t, new - c, alpha)
+        return (alpha, total + jnp.where(valid_t, c, 0.0)), alpha
+
+    (_, log_norm), alphas = jax.lax.scan(forward, (alpha0, c0), (trans.col, trans.row, log_lik[1:], valid[1:]))
+    log_alpha = jnp.concatenate([alpha0[None], alphas], axis=0)
+
+    def back(beta_next, inputs):
+        col_t, row_t, lik_next, valid_next = inputs
+        new = _log_matvec(col_t + lik_next + beta_next, e_row_t, row_max) + row_t
+        beta = jnp.where(valid_next, new - logsumexp(new), beta_next)
+        return beta, beta
+
+    beta_last = jnp.zeros_like(log_lik[-1])
+    _, betas = jax.lax.scan(back, beta_last, (trans.col, trans.row, lik[1:], valid[1:]), reverse=True)
+    log_beta = jnp.concatenate([betas, beta_last[None]], axis=0)
+    log_marg = log_alpha + log_beta
+    marginals = jnp.exp(log_marg - logsumexp(log_marg, axis=1, keepdims=True)) * valid[:, None]
+    # pairwise as a product of two shifted K-vectors and exp(shared): K^2 products, 2K exponentials per step
+    left = log_alpha[:-1] + trans.row  # [T-1, K]
+    right = trans.col + lik[1:] + log_beta[1:]
+    left = jnp.exp(left - jnp.max(left, axis=1, keepdims=True))
+    right = jnp.exp(right - jnp.max(right, axis=1, keepdims=True))
+    pair = left[:, :, None] * jnp.exp(shared - jnp.max(shared))[None] * right[:, None, :]
+    pairwise = pair / jnp.sum(pair, axis=(1, 2), keepdims=True) * valid[1:, None, None]
+    return HMMPosterior(log_norm, marginals, pairwise, log_alpha)
+
+
 def forward_backward(
-    log_init: jax.Array, log_trans: jax.Array, log_lik: jax.Array, mask: jax.Array | None = None
+    log_init: jax.Array, log_trans: jax.Array | FactoredTransitions, log_lik: jax.Array, mask: jax.Array | None = None
 ) -> HMMPosterior:
     """Smoothed marginals and pairwise marginals of one chain (see the module conventions)."""
     num_steps = log_lik.shape[0]
+    if isinstance(log_trans, FactoredTransitions):
+        return _forward_backward_factored(log_init, log_trans, log_lik, _mask_of(mask, num_steps))
     trans = _trans_at(log_trans, num_steps)
     valid = _mask_of(mask, num_steps)
     log_norm, log_alpha = forward_filter(log_init, trans, log_lik, valid)
@@ -135,15 +213,25 @@ def sample_posterior(
 
 
 def expected_potential(
-    marginals: jax.Array, pairwise: jax.Array, log_init: jax.Array, log_trans: jax.Array, log_lik: jax.Array
+    marginals: jax.Array,
+    pairwise: jax.Array,
+    log_init: jax.Array,
+    log_trans: jax.Array | FactoredTransitions,
+    log_lik: jax.Array,
 ) -> jax.Array:
     """E_q[potential(z)] of a chain distribution q given by its ``marginals`` [T, K] and ``pairwise``
     [T-1, K, K] (zero at masked steps, as :func:`forward_backward` returns them): the expected log
     initial, transition and likelihood terms. With q the posterior of the same potentials, the
     entropy is ``log_normalizer - expected_potential``."""
-    trans = _trans_at(log_trans, log_lik.shape[0])
     # where(q > 0) so that -inf potentials of impossible states give 0 * -inf = 0, not NaN
     init = jnp.sum(jnp.where(marginals[0] > 0, marginals[0] * log_init, 0.0))
     lik = jnp.sum(jnp.where(marginals > 0, marginals * log_lik, 0.0))
+    if isinstance(log_trans, FactoredTransitions):
+        # the pairwise mass only through its sums: over steps for the shared part, over one state for the others
+        shared = jnp.sum(pairwise, axis=0)
+        pair = jnp.sum(jnp.where(shared > 0, shared * log_trans.shared, 0.0))
+        pair += jnp.sum(jnp.sum(pairwise, axis=1) * log_trans.col) + jnp.sum(jnp.sum(pairwise, axis=2) * log_trans.row)
+        return init + lik + pair
+    trans = _trans_at(log_trans, log_lik.shape[0])
     pair = jnp.sum(jnp.where(pairwise > 0, pairwise * trans, 0.0))
     return init + lik + pair

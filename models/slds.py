@@ -552,20 +552,34 @@ def transition_log_probs(
     return params.trans_logits + rec[..., None, :] - _row_normaliser(params.trans_logits, rec)[..., :, None]
 
 
+def mean_transition_factors(
+    params: SLDSParams, kind: TransitionKind, xs: jax.Array, inputs: jax.Array | None = None
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The average over draws ``xs`` [..., S, T, D] of :func:`transition_log_probs` (inputs
+    [..., T, M] shared by the draws) in factored form, (shared [K, K], col [..., T-1, K], row
+    [..., T-1, K]) with average[t, i, j] = shared[i, j] + col[t, j] + row[t, i]: the log probability
+    is linear in the draw's recurrence logits (col) and row normaliser (row), so their averages give
+    the average exactly, without an [S, T-1, K, K] array (:func:`mean_transition_log_probs` is its
+    dense form)."""
+    k = params.log_init.shape[-1]
+    if kind == "stationary":
+        _step_drive(params, inputs)  # refuses inputs, as the other kinds' terms do
+        zeros = jnp.zeros((*xs.shape[:-3], xs.shape[-2] - 1, k), xs.dtype)
+        return jax.nn.log_softmax(params.trans_logits, axis=-1), zeros, zeros
+    u = None if inputs is None else inputs[..., None, :, :]
+    col = jnp.mean(_recurrence(params, xs[..., :-1, :], _step_drive(params, u)), axis=-3)  # [..., T-1, K]
+    row = -jnp.mean(transition_normaliser(params, kind, xs, u), axis=-3)  # [..., T-1, K]
+    shared = jnp.zeros((k, k), col.dtype) if kind == "recurrent_only" else params.trans_logits
+    return shared, col, row
+
+
 def mean_transition_log_probs(
     params: SLDSParams, kind: TransitionKind, xs: jax.Array, inputs: jax.Array | None = None
 ) -> jax.Array:
-    """[..., T-1, K, K] the average over draws ``xs`` [..., S, T, D] of :func:`transition_log_probs`
-    (inputs [..., T, M] shared by the draws), without forming its [S, T-1, K, K] array: the log
-    probability is linear in the draw's recurrence logits and row normaliser, so their averages
-    over the draws ([T-1, K] each) give the average exactly (up to rounding)."""
-    if kind == "stationary":
-        return transition_log_probs(params, kind, xs[..., 0, :, :], inputs)
-    u = None if inputs is None else inputs[..., None, :, :]
-    rec = jnp.mean(_recurrence(params, xs[..., :-1, :], _step_drive(params, u)), axis=-3)  # [..., T-1, K]
-    norm = jnp.mean(transition_normaliser(params, kind, xs, u), axis=-3)  # [..., T-1, K]
-    logits = rec[..., None, :] - norm[..., :, None]
-    return logits if kind == "recurrent_only" else params.trans_logits + logits
+    """[..., T-1, K, K] the average over draws ``xs`` [..., S, T, D] of :func:`transition_log_probs`,
+    from :func:`mean_transition_factors`."""
+    shared, col, row = mean_transition_factors(params, kind, xs, inputs)
+    return shared + col[..., None, :] + row[..., :, None]
 
 
 def transition_normaliser(

@@ -38,7 +38,7 @@ import numpyro
 import numpyro.distributions as dist
 import optax
 
-from navsds.inference.hmm import expected_potential, forward_backward, forward_filter
+from navsds.inference.hmm import FactoredTransitions, expected_potential, forward_backward, forward_filter
 from navsds.inference.kmeans import kmeans
 from navsds.inference.lds import (
     BlockCholesky,
@@ -55,7 +55,7 @@ from navsds.models.slds import (
     check_sequences,
     dynamics_log_lik,
     emission_log_lik,
-    mean_transition_log_probs,
+    mean_transition_factors,
     polar_factor,
     transition_curvature,
     transition_log_lik,
@@ -197,10 +197,10 @@ class SLDSGuide:
 
     # --- q(z) ---------------------------------------------------------------------------------
 
-    def _trans_terms(self, params: SLDSParams, xs: jax.Array, u: jax.Array | None) -> jax.Array:
-        """[T-1, K, K] Monte Carlo E_q[log p(z_t | z_{t-1}, x_{t-1}, u_t)] over draws xs [S, T, D]
-        (inputs u [T, M] or None)."""
-        return mean_transition_log_probs(params, self.model.transitions.kind, xs, u)
+    def _trans_terms(self, params: SLDSParams, xs: jax.Array, u: jax.Array | None) -> FactoredTransitions:
+        """The [T-1, K, K] Monte Carlo E_q[log p(z_t | z_{t-1}, x_{t-1}, u_t)] over draws xs [S, T, D]
+        (inputs u [T, M] or None), factored: the forward-backward never forms the K x K matrices."""
+        return FactoredTransitions(*mean_transition_factors(params, self.model.transitions.kind, xs, u))
 
     def _zstep(self, params, mean, cov, cross, xs, valid, u):
         """q(z) for one sequence: (marginals, pairwise, entropy)."""

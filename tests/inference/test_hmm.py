@@ -85,3 +85,32 @@ def test_sampler_matches_posterior_marginals():
     np.testing.assert_allclose(freq, post.marginals, atol=0.015)
     pair = jnp.mean(jax.nn.one_hot(z[:, :-1], 3)[:, :, :, None] * jax.nn.one_hot(z[:, 1:], 3)[:, :, None, :], 0)
     np.testing.assert_allclose(pair, post.pairwise, atol=0.015)
+
+
+@pytest.mark.parametrize("spread", [1.0, 60.0])
+def test_factored_transitions_give_the_dense_posterior(spread):
+    """forward_backward and expected_potential on FactoredTransitions (shared [K, K] + col[t, j] +
+    row[t, i], never formed) equal the dense computation, trailing padding included, also with
+    logits spread over tens of nats (where a naive exp would lose the small entries)."""
+    from navsds.inference.hmm import FactoredTransitions
+
+    rng = np.random.default_rng(7)
+    k, t = 4, 9
+    trans = FactoredTransitions(
+        jnp.asarray(spread * rng.normal(size=(k, k))),
+        jnp.asarray(spread * rng.normal(size=(t - 1, k))),
+        jnp.asarray(spread * rng.normal(size=(t - 1, k))),
+    )
+    log_init = jnp.asarray(rng.normal(size=k))
+    log_lik = jnp.asarray(3.0 * rng.normal(size=(t, k)))
+    for mask in (None, jnp.arange(t) < 6):
+        dense = forward_backward(log_init, trans.dense(), log_lik, mask)
+        fast = forward_backward(log_init, trans, log_lik, mask)
+        for a, b in zip(fast, dense, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+        lik = log_lik if mask is None else jnp.where(mask[:, None], log_lik, 0.0)
+        np.testing.assert_allclose(
+            expected_potential(fast.marginals, fast.pairwise, log_init, trans, lik),
+            expected_potential(dense.marginals, dense.pairwise, log_init, trans.dense(), lik),
+            rtol=1e-10,
+        )
