@@ -72,6 +72,7 @@ def main() -> None:
     ap.add_argument("--iters", type=int, default=25)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--num-samples", type=int, default=4)
+    ap.add_argument("--lbfgs-steps", type=int, default=SLDSGuide.lbfgs_steps, help="L-BFGS steps per M-step")
     args = ap.parse_args()
     data = dict(np.load(args.data))
     kind = str(data["transitions"])
@@ -79,7 +80,7 @@ def main() -> None:
     b, t, n = y.shape
     k, d = data["As"].shape[0], data["As"].shape[1]
     model = SLDS(k, d, n, transitions=Transitions(kind))
-    guide = SLDSGuide(model, num_samples=args.num_samples)
+    guide = SLDSGuide(model, num_samples=args.num_samples, lbfgs_steps=args.lbfgs_steps)
     key = jax.random.PRNGKey(args.seed)
     t_start = time.perf_counter()
     init_c = jax.jit(guide.init).lower(key, y).compile()
