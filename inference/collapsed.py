@@ -40,21 +40,15 @@ from numpyro.infer.autoguide import AutoDelta
 from numpyro.infer.initialization import init_to_value
 from numpyro.infer.svi import SVIRunResult
 
-from navsds.inference.guides.slds import GaussianChain, SLDSState, observed_log_likelihood
+from navsds.inference.guides.slds import _LOG_2PI, GaussianChain, SLDSState, _mask, observed_log_likelihood
 from navsds.inference.lds import BlockCholesky
 from navsds.models.slds import SLDS, SLDSParams, check_input_shape, emission_log_lik
-
-_LOG_2PI = float(jnp.log(2.0 * jnp.pi))
-
-
-def _valid(obs: jax.Array, mask: jax.Array | None) -> jax.Array:
-    return jnp.ones(obs.shape[:2], bool) if mask is None else jnp.asarray(mask, bool)
 
 
 def _log_likelihood_impl(slds: SLDS, params, obs, mask, inputs, x):
     if x is None:
         return observed_log_likelihood(slds, params, obs, mask, inputs)
-    valid = _valid(x, mask)
+    valid = _mask(x, mask)
     w = valid.astype(x.dtype)
     lik = observed_log_likelihood(slds, params, x, valid, inputs)
     emit = jnp.sum(w * jax.vmap(lambda xb, yb: emission_log_lik(params, xb, yb))(x, obs), axis=1)
@@ -152,7 +146,7 @@ def chain_guide(model: CollapsedSLDS, state: SLDSState, mask: jax.Array | None =
     )
     if m.observed_state:
         return delta
-    valid = _valid(state.x_mean, mask)
+    valid = _mask(state.x_mean, mask)
     eye = jnp.eye(m.latent_dim, dtype=state.x_mean.dtype)
     # a block connects steps t and t+1: it must vanish when either is padding, so ghosts stay independent
     link = (valid[:, 1:] & valid[:, :-1])[..., None, None]

@@ -56,6 +56,7 @@ from navsds.inference.hmm import forward_filter
 from navsds.models.slds import (
     SLDS,
     SLDSParams,
+    check_input_shape,
     check_inputs,
     dynamics_log_lik,
     sample_step,
@@ -428,14 +429,12 @@ def predict(
     context_steps = np.shape(context)[1] if np.ndim(context) == 3 else 0
     window = None
     if inputs is not None:
-        if not model.transitions.input_dim:
-            raise ValueError("predict: inputs were given but the transitions take none (Transitions(input_dim=0))")
         if isinstance(inputs, jax.core.Tracer):
             raise ValueError("predict checks the inputs on the host: pass concrete arrays, not tracers")
         window = np.asarray(inputs, dtype=float)
-        want = (np.shape(context)[0], context_steps + horizon, model.transitions.input_dim)
-        if window.shape != want:
-            raise ValueError(f"inputs must be [agents, C + H, inputs] = {want}, got {window.shape}")
+        # [agents, C + H, M]: the context's steps, then the future's
+        window_shape = (np.shape(context)[0], context_steps + horizon)
+        check_input_shape(window, model.transitions.input_dim, window_shape, "predict")
     ctx = _prepare_context(model, context, mask, None if window is None else window[:, :context_steps])
     k_post, k_future = jax.random.split(rng_key)
     posterior = _posterior(guide, params, ctx, k_post, num_sweeps)

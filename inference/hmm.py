@@ -7,7 +7,7 @@ Conventions (one sequence of T steps, K states):
   total mass either way).
 - ``log_trans`` [T-1, K, K] or [K, K]: ``log_trans[t, i, j]`` = log p(z_{t+1} = j | z_t = i), one
   matrix per transition (time-varying, as in recurrent SLDS) or one shared matrix; or, for
-  :func:`forward_backward` and :func:`expected_potential`, a :class:`FactoredTransitions`
+  :func:`forward_filter`, :func:`forward_backward` and :func:`expected_potential`, a :class:`FactoredTransitions`
   ``shared[i, j] + col[t, j] + row[t, i]`` (the recurrent SLDS's form), which they use without
   forming the [T-1, K, K] array: one shared K x K exponential, and per step K exponentials and a
   K x K matrix product instead of K^2 exponentials.
@@ -78,35 +78,6 @@ def _mask_of(mask: jax.Array | None, num_steps: int) -> jax.Array:
     return jnp.ones(num_steps, bool) if mask is None else jnp.asarray(mask, bool)
 
 
-def forward_filter(
-    log_init: jax.Array, log_trans: jax.Array, log_lik: jax.Array, mask: jax.Array | None = None
-) -> tuple[jax.Array, jax.Array]:
-    """The forward algorithm.
-
-    Returns:
-        (log_normalizer scalar, log_filtered [T, K]) as in :class:`HMMPosterior`.
-    """
-    num_steps = log_lik.shape[0]
-    trans = _trans_at(log_trans, num_steps)
-    valid = _mask_of(mask, num_steps)
-    first = log_init + jnp.where(valid[0], log_lik[0], 0.0)
-    c0 = logsumexp(first)
-    # a masked first step (an empty sequence) keeps the prior and contributes nothing
-    c0 = jnp.where(valid[0], c0, 0.0)
-    alpha0 = first - logsumexp(first)
-
-    def step(carry, inputs):
-        alpha, total = carry
-        trans_t, lik_t, valid_t = inputs
-        new = logsumexp(alpha[:, None] + trans_t, axis=0) + lik_t
-        c = logsumexp(new)
-        alpha = jnp.where(valid_t, new - c, alpha)
-        return (alpha, total + jnp.where(valid_t, c, 0.0)), alpha
-
-    (_, total), alphas = jax.lax.scan(step, (alpha0, c0), (trans, log_lik[1:], valid[1:]))
-    return total, jnp.concatenate([alpha0[None], alphas], axis=0)
-
-
 def _log_matvec(v: jax.Array, exp_m: jax.Array, shift: jax.Array) -> jax.Array:
     """log(exp(v) @ M) for ``exp_m`` = exp(log M - shift[None, :]) (column shifts ``shift`` [K]): one
     K-vector of exponentials and a product, not K^2 exponentials. Exact up to rounding unless a
@@ -116,49 +87,80 @@ def _log_matvec(v: jax.Array, exp_m: jax.Array, shift: jax.Array) -> jax.Array:
     return m + jnp.log(jnp.exp(v - m) @ exp_m) + shift
 
 
-def _forward_backward_factored(
-    log_init: jax.Array, trans: FactoredTransitions, log_lik: jax.Array, valid: jax.Array
-) -> HMMPosterior:
-    """:func:`forward_backward` for :class:`FactoredTransitions` (the same recursions and masking)."""
-    shared = trans.shared
-    col_max, row_max = jnp.max(shared, axis=0), jnp.max(shared, axis=1)
-    e_col = jnp.exp(shared - col_max[None, :])  # forward: columns shifted
-    e_row_t = jnp.exp(shared - row_max[:, None]).T  # backward: rows shifted, transposed for the product
-    first = log_init + jnp.where(valid[0], log_lik[0], 0.0)
-    c0 = jnp.where(valid[0], logsumexp(first), 0.0)
-    alpha0 = first - logsumexp(first)
-    lik = jnp.where(valid[:, None], log_lik, 0.0)
+def _messages(log_trans: jax.Array | FactoredTransitions, num_steps: int):
+    """(per-step data to scan over, forward, backward) for either form of ``log_trans``: ``forward(a,
+    data_t)`` = log sum_i exp(a_i + log_trans[t, i, :]) and ``backward(v, data_t)`` = log sum_j
+    exp(log_trans[t, :, j] + v_j), [K] each."""
+    if isinstance(log_trans, FactoredTransitions):
+        shared = log_trans.shared
+        col_max, row_max = jnp.max(shared, axis=0), jnp.max(shared, axis=1)
+        e_col = jnp.exp(shared - col_max[None, :])  # forward: columns shifted
+        e_row_t = jnp.exp(shared - row_max[:, None]).T  # backward: rows shifted, transposed for the product
 
-    def forward(carry, inputs):
+        def forward(a, data_t):
+            col_t, row_t = data_t
+            return _log_matvec(a + row_t, e_col, col_max) + col_t
+
+        def backward(v, data_t):
+            col_t, row_t = data_t
+            return _log_matvec(col_t + v, e_row_t, row_max) + row_t
+
+        return (log_trans.col, log_trans.row), forward, backward
+
+    def dense_forward(a, trans_t):
+        return logsumexp(a[:, None] + trans_t, axis=0)
+
+    def dense_backward(v, trans_t):
+        return logsumexp(trans_t + v[None, :], axis=1)
+
+    return _trans_at(log_trans, num_steps), dense_forward, dense_backward
+
+
+def forward_filter(
+    log_init: jax.Array, log_trans: jax.Array | FactoredTransitions, log_lik: jax.Array, mask: jax.Array | None = None
+) -> tuple[jax.Array, jax.Array]:
+    """The forward algorithm.
+
+    Returns:
+        (log_normalizer scalar, log_filtered [T, K]) as in :class:`HMMPosterior`.
+    """
+    num_steps = log_lik.shape[0]
+    data, forward, _ = _messages(log_trans, num_steps)
+    valid = _mask_of(mask, num_steps)
+    first = log_init + jnp.where(valid[0], log_lik[0], 0.0)
+    c0 = logsumexp(first)
+    # a masked first step (an empty sequence) keeps the prior and contributes nothing
+    c0 = jnp.where(valid[0], c0, 0.0)
+    alpha0 = first - logsumexp(first)
+
+    def step(carry, inputs):
         alpha, total = carry
-        col_t, row_t, lik_t, valid_t = inputs
-        new = _log_matvec(alpha + row_t, e_col, col_max) + col_t + lik_t
+        data_t, lik_t, valid_t = inputs
+        new = forward(alpha, data_t) + lik_t
         c = logsumexp(new)
         alpha = jnp.where(valid_t, new - c, alpha)
         return (alpha, total + jnp.where(valid_t, c, 0.0)), alpha
 
-    (_, log_norm), alphas = jax.lax.scan(forward, (alpha0, c0), (trans.col, trans.row, log_lik[1:], valid[1:]))
-    log_alpha = jnp.concatenate([alpha0[None], alphas], axis=0)
+    (_, total), alphas = jax.lax.scan(step, (alpha0, c0), (data, log_lik[1:], valid[1:]))
+    return total, jnp.concatenate([alpha0[None], alphas], axis=0)
 
-    def back(beta_next, inputs):
-        col_t, row_t, lik_next, valid_next = inputs
-        new = _log_matvec(col_t + lik_next + beta_next, e_row_t, row_max) + row_t
-        beta = jnp.where(valid_next, new - logsumexp(new), beta_next)
-        return beta, beta
 
-    beta_last = jnp.zeros_like(log_lik[-1])
-    _, betas = jax.lax.scan(back, beta_last, (trans.col, trans.row, lik[1:], valid[1:]), reverse=True)
-    log_beta = jnp.concatenate([betas, beta_last[None]], axis=0)
-    log_marg = log_alpha + log_beta
-    marginals = jnp.exp(log_marg - logsumexp(log_marg, axis=1, keepdims=True)) * valid[:, None]
-    # pairwise as a product of two shifted K-vectors and exp(shared): K^2 products, 2K exponentials per step
-    left = log_alpha[:-1] + trans.row  # [T-1, K]
-    right = trans.col + lik[1:] + log_beta[1:]
-    left = jnp.exp(left - jnp.max(left, axis=1, keepdims=True))
-    right = jnp.exp(right - jnp.max(right, axis=1, keepdims=True))
-    pair = left[:, :, None] * jnp.exp(shared - jnp.max(shared))[None] * right[:, None, :]
-    pairwise = pair / jnp.sum(pair, axis=(1, 2), keepdims=True) * valid[1:, None, None]
-    return HMMPosterior(log_norm, marginals, pairwise, log_alpha)
+def _pairwise(
+    log_alpha: jax.Array, log_trans: jax.Array | FactoredTransitions, right: jax.Array, valid: jax.Array
+) -> jax.Array:
+    """[T-1, K, K] p(z_t = i, z_{t+1} = j | all) ∝ alpha_t[i] trans_t[i, j] right_t[j] (log alpha and
+    log right = lik + beta of step t + 1), zero where step t + 1 is masked. Factored: a product of two
+    shifted K-vectors and exp(shared), K^2 products and 2K exponentials per step."""
+    if isinstance(log_trans, FactoredTransitions):
+        left = log_alpha[:-1] + log_trans.row
+        right = right + log_trans.col
+        left = jnp.exp(left - jnp.max(left, axis=1, keepdims=True))
+        right = jnp.exp(right - jnp.max(right, axis=1, keepdims=True))
+        pair = left[:, :, None] * jnp.exp(log_trans.shared - jnp.max(log_trans.shared))[None] * right[:, None, :]
+        return pair / jnp.sum(pair, axis=(1, 2), keepdims=True) * valid[1:, None, None]
+    log_pair = log_alpha[:-1, :, None] + _trans_at(log_trans, log_alpha.shape[0]) + right[:, None, :]
+    log_pair = log_pair - logsumexp(log_pair, axis=(1, 2), keepdims=True)
+    return jnp.exp(log_pair) * valid[1:, None, None]
 
 
 def forward_backward(
@@ -166,27 +168,23 @@ def forward_backward(
 ) -> HMMPosterior:
     """Smoothed marginals and pairwise marginals of one chain (see the module conventions)."""
     num_steps = log_lik.shape[0]
-    if isinstance(log_trans, FactoredTransitions):
-        return _forward_backward_factored(log_init, log_trans, log_lik, _mask_of(mask, num_steps))
-    trans = _trans_at(log_trans, num_steps)
+    data, _, backward = _messages(log_trans, num_steps)
     valid = _mask_of(mask, num_steps)
-    log_norm, log_alpha = forward_filter(log_init, trans, log_lik, valid)
+    log_norm, log_alpha = forward_filter(log_init, log_trans, log_lik, valid)
     lik = jnp.where(valid[:, None], log_lik, 0.0)
 
     def back(beta_next, inputs):
-        trans_t, lik_next, valid_next = inputs
-        new = logsumexp(trans_t + (lik_next + beta_next)[None, :], axis=1)
+        data_t, lik_next, valid_next = inputs
+        new = backward(lik_next + beta_next, data_t)
         beta = jnp.where(valid_next, new - logsumexp(new), beta_next)
         return beta, beta
 
     beta_last = jnp.zeros_like(log_lik[-1])
-    _, betas = jax.lax.scan(back, beta_last, (trans, lik[1:], valid[1:]), reverse=True)
+    _, betas = jax.lax.scan(back, beta_last, (data, lik[1:], valid[1:]), reverse=True)
     log_beta = jnp.concatenate([betas, beta_last[None]], axis=0)
     log_marg = log_alpha + log_beta
     marginals = jnp.exp(log_marg - logsumexp(log_marg, axis=1, keepdims=True)) * valid[:, None]
-    log_pair = log_alpha[:-1, :, None] + trans + (lik[1:] + log_beta[1:])[:, None, :]
-    log_pair = log_pair - logsumexp(log_pair, axis=(1, 2), keepdims=True)
-    pairwise = jnp.exp(log_pair) * valid[1:, None, None]
+    pairwise = _pairwise(log_alpha, log_trans, lik[1:] + log_beta[1:], valid)
     return HMMPosterior(log_norm, marginals, pairwise, log_alpha)
 
 

@@ -559,8 +559,7 @@ def mean_transition_factors(
     [..., T, M] shared by the draws) in factored form, (shared [K, K], col [..., T-1, K], row
     [..., T-1, K]) with average[t, i, j] = shared[i, j] + col[t, j] + row[t, i]: the log probability
     is linear in the draw's recurrence logits (col) and row normaliser (row), so their averages give
-    the average exactly, without an [S, T-1, K, K] array (:func:`mean_transition_log_probs` is its
-    dense form)."""
+    the average exactly, without an [S, T-1, K, K] array."""
     k = params.log_init.shape[-1]
     if kind == "stationary":
         _step_drive(params, inputs)  # refuses inputs, as the other kinds' terms do
@@ -571,15 +570,6 @@ def mean_transition_factors(
     row = -jnp.mean(transition_normaliser(params, kind, xs, u), axis=-3)  # [..., T-1, K]
     shared = jnp.zeros((k, k), col.dtype) if kind == "recurrent_only" else params.trans_logits
     return shared, col, row
-
-
-def mean_transition_log_probs(
-    params: SLDSParams, kind: TransitionKind, xs: jax.Array, inputs: jax.Array | None = None
-) -> jax.Array:
-    """[..., T-1, K, K] the average over draws ``xs`` [..., S, T, D] of :func:`transition_log_probs`,
-    from :func:`mean_transition_factors`."""
-    shared, col, row = mean_transition_factors(params, kind, xs, inputs)
-    return shared + col[..., None, :] + row[..., :, None]
 
 
 def transition_normaliser(

@@ -212,7 +212,8 @@ def test_input_driven_futures_switch_with_the_future_inputs_step_by_step():
     # agent 2's first returned step sits 3 window steps after its last observed one: the gap's inputs
     moved = futures[2, :, 0] - context[2, 0, 0]
     np.testing.assert_allclose(moved, np.where(u[2, 1:c + 1, 0] > 0, 1.0, -1.0).sum(), atol=0.2)
-    with pytest.raises(ValueError, match=r"inputs must be \[agents, C \+ H, inputs\]"):
+    wrong_window = r"predict: inputs must be \[sequences, steps, inputs\] = \(3, 9, 1\), got \(3, 8, 1\)"
+    with pytest.raises(ValueError, match=wrong_window):
         predict(jax.random.PRNGKey(0), guide, p, context, h, mask=mask, inputs=jnp.asarray(u[:, :-1]))
     with pytest.raises(ValueError, match="inputs were given but the transitions take none"):
         plain = SLDSGuide(SLDS(k, 1, emissions=None, transitions=Transitions("recurrent")))

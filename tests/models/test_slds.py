@@ -17,7 +17,7 @@ from navsds.models.slds import (
     GaussianEmissions,
     Transitions,
     dynamics_log_lik,
-    mean_transition_log_probs,
+    mean_transition_factors,
     transition_curvature,
     transition_log_lik,
     transition_log_probs,
@@ -191,13 +191,15 @@ def test_fast_transition_terms_equal_the_definition(kind, num_inputs):
 @pytest.mark.parametrize(
     ("kind", "num_inputs"), [("stationary", 0), ("recurrent", 0), ("recurrent_only", 0), ("recurrent", 1)]
 )
-def test_mean_transition_log_probs_is_the_average_over_draws(kind, num_inputs):
+def test_mean_transition_factors_are_the_average_over_draws(kind, num_inputs):
     model = SLDS(3, 2, emissions=None, transitions=Transitions(kind, input_dim=num_inputs))
     p = prior_params(model, 2)
     xs = jax.random.normal(jax.random.PRNGKey(0), (2, 5, 7, 2))  # [B, S, T, D]
     u = jax.random.normal(jax.random.PRNGKey(1), (2, 7, 1)) if num_inputs else None
     per_draw = transition_log_probs(p, kind, xs, None if u is None else u[:, None])
-    np.testing.assert_allclose(mean_transition_log_probs(p, kind, xs, u), per_draw.mean(axis=1), rtol=1e-12, atol=1e-12)
+    shared, col, row = mean_transition_factors(p, kind, xs, u)
+    dense = shared + col[..., None, :] + row[..., :, None]
+    np.testing.assert_allclose(dense, per_draw.mean(axis=1), rtol=1e-12, atol=1e-12)
 
 
 def test_recurrent_normaliser_is_exact_for_wide_logits():
