@@ -12,12 +12,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
 import jax
 
-jax.config.update("jax_enable_x64", True)
+# x64 must be set before any array exists, so the flag is read here as well as by argparse below
+jax.config.update("jax_enable_x64", "--float32" not in sys.argv)
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -73,14 +75,19 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--num-samples", type=int, default=4)
     ap.add_argument("--lbfgs-steps", type=int, default=SLDSGuide.lbfgs_steps, help="L-BFGS steps per M-step")
+    ap.add_argument("--newton-steps", type=int, default=SLDSGuide.newton_steps, help="Newton steps of q(x) per sweep")
+    ap.add_argument("--float32", action="store_true", help="fit in float32 (default float64)")
     args = ap.parse_args()
     data = dict(np.load(args.data))
     kind = str(data["transitions"])
-    y, y_test = jnp.asarray(data["y_train"]), jnp.asarray(data["y_test"])
+    dtype = jnp.float32 if args.float32 else jnp.float64
+    y, y_test = jnp.asarray(data["y_train"], dtype), jnp.asarray(data["y_test"], dtype)
     b, t, n = y.shape
     k, d = data["As"].shape[0], data["As"].shape[1]
     model = SLDS(k, d, n, transitions=Transitions(kind))
-    guide = SLDSGuide(model, num_samples=args.num_samples, lbfgs_steps=args.lbfgs_steps)
+    guide = SLDSGuide(
+        model, num_samples=args.num_samples, lbfgs_steps=args.lbfgs_steps, newton_steps=args.newton_steps
+    )
     key = jax.random.PRNGKey(args.seed)
     t_start = time.perf_counter()
     init_c = jax.jit(guide.init).lower(key, y).compile()
@@ -116,6 +123,7 @@ def main() -> None:
         "latent_dim": d,
         "obs_dim": n,
         "device": jax.devices()[0].platform,
+        "dtype": jnp.dtype(dtype).name,
         "compile_s": round(compile_s, 3),
         "init_s": round(init_s, 3),
         "navsds_s": round(float(np.median(times)), 4),

@@ -39,6 +39,7 @@ probabilities), :func:`transition_normaliser` (one log normaliser per row and st
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
@@ -495,40 +496,54 @@ def _recurrence(params: SLDSParams, x_prev: jax.Array, drive: jax.Array | None =
     return rec if drive is None else rec + drive
 
 
-def _shifted_exponentials(trans_logits: jax.Array, rec: jax.Array) -> tuple[jax.Array, ...]:
+def _mix(e_logits: jax.Array, e: jax.Array, axis: int) -> jax.Array:
+    """sum_j e_logits[i, j] e[..., j, ...] along the states axis (0 or -1) of ``e``."""
+    return jnp.tensordot(e_logits, e, axes=(1, 0)) if axis == 0 else e @ e_logits.T
+
+
+def _shifted_exponentials(trans_logits: jax.Array, rec: jax.Array, axis: int = -1) -> tuple[jax.Array, ...]:
     """The recurrent transitions' exponentials, each shifted by its maximum: ``e_rec`` [..., K] =
     exp(rec - m), ``e_logits`` [K, K] = exp(trans_logits - c), their row sums ``s`` [..., K] =
-    e_rec @ e_logits^T, and the shifts m [..., 1], c [K]. Then p(j | i) = e_logits[i, j] e_rec[j] / s[i]
+    e_rec @ e_logits^T, and the shifts m [..., 1], c [K] (``axis`` = 0: the states on the leading
+    axis of ``rec`` [K, ...] instead, and c [K, 1, ...]). Then p(j | i) = e_logits[i, j] e_rec[j] / s[i]
     and the row normaliser is log s + m + c: K exponentials per step instead of K^2. Exact up to
     rounding unless, for some row i, every j is at least ~700 nats (float64; ~87 in float32) below
     the row's best logit or the step's best recurrence term: no fitted model comes near that."""
-    m = jax.lax.stop_gradient(jnp.max(rec, axis=-1, keepdims=True))
+    m = jax.lax.stop_gradient(jnp.max(rec, axis=axis, keepdims=True))
     c = jax.lax.stop_gradient(jnp.max(trans_logits, axis=-1))
     e_rec, e_logits = jnp.exp(rec - m), jnp.exp(trans_logits - c[:, None])
-    return e_rec, e_logits, e_rec @ e_logits.T, m, c
+    if axis == 0:
+        c = c.reshape(-1, *([1] * (rec.ndim - 1)))
+    return e_rec, e_logits, _mix(e_logits, e_rec, axis), m, c
 
 
-@jax.custom_vjp
-def _row_normaliser(trans_logits: jax.Array, rec: jax.Array) -> jax.Array:
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _row_normaliser(trans_logits: jax.Array, rec: jax.Array, axis: int = -1) -> jax.Array:
     """[..., K] log sum_j exp(trans_logits[i, j] + rec[..., j]) for every row i (trans_logits
-    [K, K]; :func:`_shifted_exponentials`). Its gradient is written out (below): with g the
-    cotangent and p_ij = e_logits[i, j] e_rec[j] / s_i, d rec_j = sum_i g_i p_ij = e_rec_j
-    ((g / s) @ e_logits)_j and d trans_logits_ij = sum over steps of g_i p_ij, two matmuls, where
-    JAX's own reverse pass through the shifted exponentials and the matmul measured ~4x the value."""
-    _, _, s, m, c = _shifted_exponentials(trans_logits, rec)
+    [K, K]; :func:`_shifted_exponentials`; ``axis`` = 0 for ``rec`` [K, ...] with the states leading,
+    the layout of the L-BFGS M-step: with the long axis last, its exponentials and matmuls ran ~2x
+    faster on CPU). Its gradient is written out (below): with g the cotangent and
+    p_ij = e_logits[i, j] e_rec[j] / s_i, d rec_j = sum_i g_i p_ij = e_rec_j ((g / s) @ e_logits)_j and
+    d trans_logits_ij = sum over steps of g_i p_ij, two matmuls, where JAX's own reverse pass through
+    the shifted exponentials and the matmul measured ~4x the value."""
+    _, _, s, m, c = _shifted_exponentials(trans_logits, rec, axis)
     return jnp.log(s) + m + c
 
 
-def _row_normaliser_fwd(trans_logits: jax.Array, rec: jax.Array):
-    e_rec, e_logits, s, m, c = _shifted_exponentials(trans_logits, rec)
+def _row_normaliser_fwd(trans_logits: jax.Array, rec: jax.Array, axis: int = -1):
+    e_rec, e_logits, s, m, c = _shifted_exponentials(trans_logits, rec, axis)
     return jnp.log(s) + m + c, (e_rec, e_logits, s)
 
 
-def _row_normaliser_bwd(residuals, g: jax.Array):
+def _row_normaliser_bwd(axis: int, residuals, g: jax.Array):
     e_rec, e_logits, s = residuals
     g_s = g / s  # [..., K]
-    d_rec = e_rec * (g_s @ e_logits)
-    d_logits = e_logits * jnp.einsum("...i,...j->ij", g_s, e_rec)
+    d_rec = e_rec * _mix(e_logits.T, g_s, axis)
+    if axis == 0:
+        rest = tuple(range(1, g_s.ndim))
+        d_logits = e_logits * jnp.tensordot(g_s, e_rec, axes=(rest, rest))
+    else:
+        d_logits = e_logits * jnp.einsum("...i,...j->ij", g_s, e_rec)
     return d_logits, d_rec
 
 
@@ -587,6 +602,18 @@ def transition_normaliser(
     if kind == "recurrent_only":
         return jnp.broadcast_to(logsumexp(rec, axis=-1, keepdims=True), rec.shape)
     return _row_normaliser(params.trans_logits, rec)
+
+
+def leading_row_normaliser(params: SLDSParams, kind: TransitionKind, rec: jax.Array) -> jax.Array:
+    """[K, ...] the normaliser of every row i of the recurrent kinds' transitions, given the
+    recurrence logits ``rec`` [K, ...] (R x_{t-1} + r + W u_t) with the states on the *leading* axis
+    and any trailing shape: :func:`transition_normaliser` in the layout of the L-BFGS M-step, which
+    flattens every draw and step into one long trailing axis."""
+    if kind == "recurrent_only":
+        return jnp.broadcast_to(logsumexp(rec, axis=0, keepdims=True), rec.shape)
+    if kind != "recurrent":
+        raise ValueError(f"leading_row_normaliser: recurrent kinds only, got {kind!r}")
+    return _row_normaliser(params.trans_logits, rec, 0)
 
 
 def transition_log_lik(

@@ -10,7 +10,9 @@ One sweep, per sequence (all vmapped over the batch):
 2. q(x) = N(mode, J^-1) by Newton's method on ``E_q(z)[log p(x, y, z)]``, which is concave in x: the
    negative Hessian J is block tridiagonal (dynamics couple neighbours, the recurrence adds a
    block-diagonal softmax curvature), so each step is a block-tridiagonal Cholesky solve (the shape of
-   a Kalman smoother), and each step keeps the best of three step lengths (1, 1/2, 1/4) per sequence;
+   a Kalman smoother), and each step backtracks from the full step (1, 1/2, 1/4, else none) per
+   sequence until the objective does not fall. Warm-started from the last sweep, one step per sweep
+   (the default) tracks the mode; J is the negative Hessian that step factorised;
 3. closed-form M-step (MAP under the conjugate priors) of the initial state, dynamics, emissions and
    stationary transitions; L-BFGS on the recurrence weights (log_P, R, r, and the input weights W of
    input-driven transitions) with the same draws.
@@ -42,10 +44,10 @@ from navsds.inference.hmm import FactoredTransitions, expected_potential, forwar
 from navsds.inference.kmeans import kmeans
 from navsds.inference.lds import (
     BlockCholesky,
+    batch_sample,
     block_cholesky,
     block_covariances,
     block_logdet,
-    block_sample,
     block_solve,
 )
 from navsds.models.slds import (
@@ -55,12 +57,12 @@ from navsds.models.slds import (
     check_sequences,
     dynamics_log_lik,
     emission_log_lik,
+    leading_row_normaliser,
     mean_transition_factors,
     polar_factor,
     transition_curvature,
     transition_log_lik,
     transition_log_probs,
-    transition_normaliser,
 )
 
 _LOG_2PI = jnp.log(2.0 * jnp.pi)
@@ -174,7 +176,8 @@ class SLDSGuide:
         model: the SLDS.
         num_samples: Monte Carlo draws of q(x) per sweep for the recurrence terms.
         newton_steps: Newton steps of the Laplace update per sweep (warm-started; on the shared K = 10
-            benchmark a third step changed the ELBO after 25 sweeps by less than 1e-4 nats per step).
+            benchmark a second step changed neither the ELBO nor the held-out ELBO after 25 sweeps at
+            the fourth digit, in float64 or float32).
         lbfgs_steps: L-BFGS iterations on the recurrence weights per sweep.
         init_arhmm_iters: EM iterations of the ARHMM fitted to the PCA states at initialisation.
         init_kmeans_iters: Lloyd iterations of the k-means segmentation that starts the ARHMM.
@@ -187,7 +190,7 @@ class SLDSGuide:
 
     model: SLDS
     num_samples: int = 4
-    newton_steps: int = 2
+    newton_steps: int = 1
     lbfgs_steps: int = 10
     init_arhmm_iters: int = 25
     init_kmeans_iters: int = 20
@@ -247,18 +250,33 @@ class SLDSGuide:
     def _xstep(self, params, x, y, marg, pair, valid, u):
         """Laplace q(x) for one sequence: (mode, cov, cross, logdet J)."""
         obj = lambda v: self._objective(params, v, y, marg, pair, valid, u)  # noqa: E731
-        grad = jax.grad(obj)
+        value_and_grad = jax.value_and_grad(obj)
 
         def newton(x, _):
+            value, grad = value_and_grad(x)
             chol = block_cholesky(*self._precision_blocks(params, x, marg, pair, valid, u))
-            step = block_solve(chol, grad(x))
-            cands = jnp.stack([x + step, x + 0.5 * step, x + 0.25 * step, x])
-            vals = jax.vmap(obj)(cands)
-            vals = jnp.where(jnp.isfinite(vals), vals, -jnp.inf)
-            return cands[jnp.argmax(vals)], None
+            step = block_solve(chol, grad)
+            # backtracking from the full step: one evaluation when it does not lower the objective
+            # (nearly every warm-started step), a halving while it does, down to 1/4; then no move.
+            # Under vmap the loop runs until the last sequence is done, so "lower" allows the rounding
+            # error of the sum (near the mode a full step changes it by less: in float32 half the
+            # sequences would otherwise halve twice for nothing).
+            floor = value - 64.0 * jnp.finfo(x.dtype).eps * (1.0 + jnp.abs(value))
+            not_done = lambda c: (c[0] > 0.3) & ~(c[1] >= floor)  # noqa: E731  (NaN: not done)
+            halve = lambda c: (0.5 * c[0], obj(x + 0.5 * c[0] * step))  # noqa: E731
+            scale, new_value = jax.lax.while_loop(not_done, halve, (jnp.ones((), x.dtype), obj(x + step)))
+            return jnp.where(new_value >= floor, x + scale * step, x), chol
 
-        x, _ = jax.lax.scan(newton, x, None, length=self.newton_steps)
-        chol = block_cholesky(*self._precision_blocks(params, x, marg, pair, valid, u))
+        # the precision of q(x) is the one the last Newton step factorised (at the point it started
+        # from): one factorisation per step serves both, where a fresh one at the new mode cost ~10 % of
+        # a sweep. Warm-started, the last step is small and the two agree: on the K = 10 benchmark the
+        # ELBO after 25 sweeps matched to 1e-4 nats per step. With one state and no recurrence the
+        # precision does not depend on x, so the Kalman-smoother equality is exact either way.
+        chol = None
+        for _ in range(self.newton_steps):
+            x, chol = newton(x, None)
+        if chol is None:
+            chol = block_cholesky(*self._precision_blocks(params, x, marg, pair, valid, u))
         cov, cross = block_covariances(chol)
         return x, cov, cross, block_logdet(chol), chol
 
@@ -317,7 +335,12 @@ class SLDSGuide:
         init_cov = init_scatter / (nu - d - 1 + 1 + n0)[:, None, None]
         init_cov = 0.5 * (init_cov + jnp.swapaxes(init_cov, 1, 2))
         conc = m.transitions.concentration
-        log_init = jnp.log(n0 + conc - 1.0 + 1e-300) - jnp.log(jnp.sum(n0 + conc - 1.0 + 1e-300))
+        # a state no sequence starts in keeps a weight whose exponential is still a normal number
+        # after normalising (~1e-292 in float64, ~1e-31 in float32): at exactly 0 the Dirichlet
+        # prior's (concentration - 1) log pi0 is 0 * -inf = NaN
+        counts0 = jnp.maximum(n0 + conc - 1.0, 0.0)
+        floor = jnp.sum(counts0) * jnp.finfo(n0.dtype).tiny / jnp.finfo(n0.dtype).eps
+        log_init = jnp.log(counts0 + floor) - jnp.log(jnp.sum(counts0 + floor))
         C, dd, obs_var = p.C, p.d, p.obs_var
         if m.emissions is not None:
             C, dd, obs_var = self._emission_m_step(exx, mean, y, w, p)
@@ -409,20 +432,25 @@ class SLDSGuide:
         tr = self.model.transitions
         if tr.kind == "stationary":
             counts = jnp.sum(pair, axis=(0, 1)) + tr.concentration - 1.0 + tr.stickiness * jnp.eye(pair.shape[-1])
-            counts = jnp.maximum(counts, 1e-300)
+            counts = jnp.maximum(counts, jnp.finfo(counts.dtype).tiny)
             return params._replace(trans_logits=jnp.log(counts / jnp.sum(counts, -1, keepdims=True)))
         k = params.log_init.shape[0]
         total = jnp.maximum(jnp.sum(pair), 1.0)
         num_draws = xs.shape[1]  # xs [B, S, T, D]
         # transition_log_lik with the sufficient statistics of its linear part taken out of the loop:
         # only the normaliser needs every draw and step at each L-BFGS evaluation
-        row = jnp.sum(pair, axis=-1)[:, None]  # [B, 1, T-1, K]
         col = jnp.sum(pair, axis=-2)  # [B, T-1, K]
         col_x = jnp.einsum("btk,bstd->kd", col, xs[:, :, :-1]) / num_draws
         col_n = jnp.sum(col, axis=(0, 1))
         counts = jnp.sum(pair, axis=(0, 1))
-        u_draws = None if u is None else u[:, None]  # [B, 1, T, M], shared by the draws
         col_u = None if u is None else jnp.einsum("btk,btm->km", col, u[:, 1:])
+        # every draw and step of the normaliser on one trailing axis, the states leading
+        # (:func:`leading_row_normaliser`): [D, N], [K, N], [M, N] with N = B S (T-1)
+        rows_shape = (*xs.shape[:2], xs.shape[2] - 1)
+        lead = lambda a: jnp.moveaxis(jnp.broadcast_to(a, (*rows_shape, a.shape[-1])), -1, 0).reshape(a.shape[-1], -1)  # noqa: E731
+        x_lead = lead(xs[:, :, :-1])
+        row_lead = lead(jnp.sum(pair, axis=-1)[:, None])
+        u_lead = None if u is None else lead(u[:, None, 1:])
 
         def loss(theta):
             log_p, R, r, W = theta
@@ -430,7 +458,8 @@ class SLDSGuide:
             fit = jnp.sum(R * col_x) + jnp.sum(r * col_n)
             if tr.kind == "recurrent":
                 fit += jnp.sum(counts * log_p)
-            fit -= jnp.sum(row * transition_normaliser(pp, tr.kind, xs, u_draws)) / num_draws
+            rec = R @ x_lead + r[:, None] + (0.0 if W is None else W @ u_lead)
+            fit -= jnp.sum(row_lead * leading_row_normaliser(pp, tr.kind, rec)) / num_draws
             prior = -0.5 * (jnp.sum(R**2) / tr.weight_scale**2 + jnp.sum(r**2) / tr.logit_scale**2)
             if W is not None:
                 fit += jnp.sum(W * col_u)
@@ -529,8 +558,7 @@ class SLDSGuide:
         if self.model.observed_state or self.model.transitions.kind == "stationary":
             # stationary transitions do not look at x; observed states are exact: one "draw"
             return state.x_mean[:, None]
-        keys = jax.random.split(key, state.x_mean.shape[0])
-        return jax.vmap(lambda k, c, m: block_sample(k, c, m, self.num_samples))(keys, state.x_chol, state.x_mean)
+        return batch_sample(key, state.x_chol, state.x_mean, self.num_samples)
 
     # --- objective ----------------------------------------------------------------------------
 
@@ -741,10 +769,9 @@ class GaussianChain(dist.Distribution):
 
     def sample(self, key, sample_shape=()):
         """Draws ``[*sample_shape, *event_shape]`` (every sequence's whole path), by block-tridiagonal
-        back-substitution (:func:`~navsds.inference.lds.block_sample`)."""
+        back-substitution (:func:`~navsds.inference.lds.batch_sample`)."""
         n = int(jnp.prod(jnp.array(sample_shape))) if sample_shape else 1
-        keys = jax.random.split(key, self.loc.shape[0])
-        draws = jax.vmap(lambda k, c, m: block_sample(k, c, m, n))(keys, self.chol, self.loc)  # [B, n, T, D]
+        draws = batch_sample(key, self.chol, self.loc, n)  # [B, n, T, D]
         draws = jnp.moveaxis(draws, 1, 0)
         if self.time_first:
             draws = jnp.swapaxes(draws, 1, 2)
@@ -781,8 +808,7 @@ def observed_log_likelihood(
 
 def draw_posterior_states(rng_key: jax.Array, guide: SLDSGuide, state: SLDSState) -> jax.Array:
     """[B, S, T, D] draws of q(x) (S = ``guide.num_samples``), e.g. for posterior predictive checks."""
-    keys = jax.random.split(rng_key, state.x_mean.shape[0])
-    return jax.vmap(lambda k, c, m: block_sample(k, c, m, guide.num_samples))(keys, state.x_chol, state.x_mean)
+    return batch_sample(rng_key, state.x_chol, state.x_mean, guide.num_samples)
 
 
 __all__ = [

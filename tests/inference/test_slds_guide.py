@@ -2,6 +2,10 @@
 rising ELBO on a known rSLDS (the shared K = 4 benchmark data, subset), and the K = 10 rSLDS's
 dynamics and recurrence recovered from its true states (the observed-state variant: exact EM)."""
 
+import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import jax
@@ -85,19 +89,33 @@ def test_bound_guide_scores_the_guides_elbo_in_numpyro():
         np.testing.assert_allclose(log_p - log_q, elbo, rtol=1e-10)
 
 
+# The K = 4 fit of two tests below; the float32 test runs the same lines in a fresh interpreter.
+_K4_FIT = """
+data = np.load(BENCH)
+y = jnp.asarray(data["y_train"][:25], DTYPE)
+model = SLDS(4, 4, 4, transitions=Transitions("recurrent"))
+# four seeded segmentation restarts inside init: a single k-means start merges two true states
+# for some seeds (accuracy ~0.76), and the best ARHMM objective picks a start that does not
+guide = SLDSGuide(model, num_samples=4, init_arhmm_iters=10, init_restarts=4)
+# one compiled init and one compiled lax.scan of the 12 sweeps (the engine's path)
+fit = CAVI(model, guide).run(jax.random.PRNGKey(0), 12, y, progress_bar=False)
+elbos = -np.asarray(fit.losses) / y.size * 4
+"""
+
+
+@pytest.fixture(scope="module")
+def k4_fit():
+    scope = {"np": np, "jnp": jnp, "jax": jax, "SLDS": SLDS, "SLDSGuide": SLDSGuide, "Transitions": Transitions,
+             "CAVI": CAVI, "BENCH": BENCH, "DTYPE": jnp.float64}
+    exec(_K4_FIT, scope)
+    return scope["data"], scope["fit"], scope["elbos"]
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not BENCH.exists(), reason="shared benchmark data absent")
-def test_recovers_a_known_rslds():
-    data = np.load(BENCH)
-    y = jnp.asarray(data["y_train"][:25])
-    model = SLDS(4, 4, 4, transitions=Transitions("recurrent"))
-    # four seeded segmentation restarts inside init: a single k-means start merges two true states
-    # for some seeds (accuracy ~0.76), and the best ARHMM objective picks a start that does not
-    guide = SLDSGuide(model, num_samples=4, init_arhmm_iters=10, init_restarts=4)
-    # one compiled init and one compiled lax.scan of the 12 sweeps (the engine's path)
-    fit = CAVI(model, guide).run(jax.random.PRNGKey(0), 12, y, progress_bar=False)
+def test_recovers_a_known_rslds(k4_fit):
+    data, fit, elbos = k4_fit
     state = fit.state
-    elbos = -np.asarray(fit.losses) / y.size * 4
     # MC noise of the softmax normaliser: < 2e-3 nats per step with 4 draws at this size
     assert np.all(np.diff(elbos) > -2e-3), elbos
     assert elbos[-1] > elbos[0]
@@ -109,6 +127,35 @@ def test_recovers_a_known_rslds():
 
     rows, cols = linear_sum_assignment(-conf)
     assert conf[rows, cols].sum() / conf.sum() > 0.85
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not BENCH.exists(), reason="shared benchmark data absent")
+def test_a_float32_fit_is_finite_and_as_good_as_the_float64_one(k4_fit):
+    """The same fit with x64 off (a fresh interpreter: this process runs in float64): the state stays
+    float32, every sweep's ELBO is finite and rises up to the MC noise, and the last is within 0.01
+    nats per step of the float64 fit's (measured 0.002; the draws differ with the dtype). Written
+    after a float32 fit gave a NaN ELBO: the initial-state M-step's 1e-300 floor is 0 in float32, so
+    an unvisited state had pi0 = 0 and the Dirichlet prior's 0 log 0 was NaN."""
+    code = (
+        "import json, jax, jax.numpy as jnp, numpy as np\n"
+        "from pathlib import Path\n"
+        "from navsds.inference.cavi import CAVI\n"
+        "from navsds.inference.guides.slds import SLDSGuide\n"
+        "from navsds.models.slds import SLDS, Transitions\n"
+        f"BENCH, DTYPE = Path({str(BENCH)!r}), jnp.float32\n"
+        + _K4_FIT
+        + "print(json.dumps({'dtype': str(fit.state.x_mean.dtype), 'elbos': elbos.tolist()}))\n"
+    )
+    env = {**os.environ, "JAX_ENABLE_X64": "0"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env=env)
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    elbos32 = np.asarray(result["elbos"])
+    assert result["dtype"] == "float32"
+    assert np.all(np.isfinite(elbos32)), elbos32
+    assert np.all(np.diff(elbos32) > -2e-3), elbos32
+    assert abs(elbos32[-1] - k4_fit[2][-1]) < 0.01, (elbos32[-1], k4_fit[2][-1])
 
 
 @pytest.mark.slow

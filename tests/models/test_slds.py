@@ -17,6 +17,7 @@ from navsds.models.slds import (
     GaussianEmissions,
     Transitions,
     dynamics_log_lik,
+    leading_row_normaliser,
     mean_transition_factors,
     transition_curvature,
     transition_log_lik,
@@ -200,6 +201,32 @@ def test_mean_transition_factors_are_the_average_over_draws(kind, num_inputs):
     shared, col, row = mean_transition_factors(p, kind, xs, u)
     dense = shared + col[..., None, :] + row[..., :, None]
     np.testing.assert_allclose(dense, per_draw.mean(axis=1), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["recurrent", "recurrent_only"])
+def test_the_leading_layout_normaliser_equals_the_definition(kind):
+    """leading_row_normaliser (the M-step's layout: states first, every draw and step on the trailing
+    axes) equals logsumexp of the full logits, in value and in its hand-written gradient with respect
+    to log_P and the recurrence logits."""
+    model = SLDS(3, 2, emissions=None, transitions=Transitions(kind))
+    p = prior_params(model, 1)
+    p = p._replace(trans_logits=3.0 * jax.random.normal(jax.random.PRNGKey(2), (3, 3)))
+    rec = 3.0 * jax.random.normal(jax.random.PRNGKey(3), (3, 4, 5))  # [K, ...]
+    weights = jax.random.uniform(jax.random.PRNGKey(4), (3, 4, 5))
+
+    def reference(log_p, rec):
+        shared = log_p if kind == "recurrent" else jnp.zeros_like(log_p)
+        logits = jnp.moveaxis(rec, 0, -1)[..., None, :] + shared  # [..., i, j]
+        return jnp.moveaxis(jax.scipy.special.logsumexp(logits, axis=-1), -1, 0)
+
+    def fast(log_p, rec):
+        return leading_row_normaliser(p._replace(trans_logits=log_p), kind, rec)
+
+    np.testing.assert_allclose(fast(p.trans_logits, rec), reference(p.trans_logits, rec), rtol=1e-12)
+    got = jax.grad(lambda a, b: jnp.sum(weights * fast(a, b)), (0, 1))(p.trans_logits, rec)
+    want = jax.grad(lambda a, b: jnp.sum(weights * reference(a, b)), (0, 1))(p.trans_logits, rec)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
 
 
 def test_recurrent_normaliser_is_exact_for_wide_logits():
