@@ -77,7 +77,16 @@ def main() -> None:
     ap.add_argument("--lbfgs-steps", type=int, default=SLDSGuide.lbfgs_steps, help="L-BFGS steps per M-step")
     ap.add_argument("--newton-steps", type=int, default=SLDSGuide.newton_steps, help="Newton steps of q(x) per sweep")
     ap.add_argument("--float32", action="store_true", help="fit in float32 (default float64)")
+    ap.add_argument(
+        "--compilation-cache",
+        type=Path,
+        help="JAX's persistent compilation cache in this folder: a second run loads the compiled programs "
+        "(compile_s then is tracing plus loading; the first run's compile_s is the cold figure)",
+    )
     args = ap.parse_args()
+    if args.compilation_cache is not None:
+        jax.config.update("jax_compilation_cache_dir", str(args.compilation_cache))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     data = dict(np.load(args.data))
     kind = str(data["transitions"])
     dtype = jnp.float32 if args.float32 else jnp.float64
@@ -90,8 +99,9 @@ def main() -> None:
     )
     key = jax.random.PRNGKey(args.seed)
     t_start = time.perf_counter()
-    init_c = jax.jit(guide.init).lower(key, y).compile()
-    state_shape = jax.eval_shape(guide.init, key, y)
+    init_lowered = jax.jit(guide.init).lower(key, y)
+    init_c = init_lowered.compile()
+    state_shape = init_lowered.out_info  # the state's shapes without tracing init a second time
     update_c = jax.jit(guide.update).lower(state_shape, y).compile()
     elbo_c = jax.jit(guide.elbo).lower(state_shape, y).compile()
     compile_s = time.perf_counter() - t_start
@@ -124,6 +134,7 @@ def main() -> None:
         "obs_dim": n,
         "device": jax.devices()[0].platform,
         "dtype": jnp.dtype(dtype).name,
+        "compilation_cache": None if args.compilation_cache is None else str(args.compilation_cache),
         "compile_s": round(compile_s, 3),
         "init_s": round(init_s, 3),
         "navsds_s": round(float(np.median(times)), 4),

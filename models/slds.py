@@ -390,43 +390,42 @@ class SLDS:
         # the scanned sites carry the prefix in their names: numpyro's enumerated scan looks up
         # "_PREV_<name>" and does not see a scope handler's prefix
         site = f"{self.name}/"
-        if True:
-            valid = jnp.ones((num_sequences, num_steps), bool) if mask is None else jnp.asarray(mask, bool)
-            obs_t = None if obs is None else jnp.swapaxes(obs, 0, 1)
-            q_chol, init_chol = jnp.linalg.cholesky(p.Q), jnp.linalg.cholesky(p.init_cov)
-            d = self.latent_dim
-            kind = self.transitions.kind
+        valid = jnp.ones((num_sequences, num_steps), bool) if mask is None else jnp.asarray(mask, bool)
+        obs_t = None if obs is None else jnp.swapaxes(obs, 0, 1)
+        q_chol, init_chol = jnp.linalg.cholesky(p.Q), jnp.linalg.cholesky(p.init_cov)
+        d = self.latent_dim
+        kind = self.transitions.kind
 
-            def step(carry, step_data):
-                z_prev, x_prev = carry
-                t, valid_t, obs_now, u_now = step_data
-                if u_now is not None:
-                    u_now = jnp.where(valid_t[:, None], u_now, 0.0)
-                with numpyro.plate("sequences", num_sequences, dim=-1):
-                    logits = _logits(p, kind, z_prev, x_prev, u_now)
-                    logits = jnp.where(t == 0, p.log_init, logits)
-                    z = numpyro.sample(site + "z", dist.Categorical(logits=logits), infer={"enumerate": "parallel"})
-                    loc = jnp.where(
-                        t == 0, p.init_mean[z], jnp.einsum("...ij,...j->...i", p.A[z], x_prev) + p.b[z]
+        def step(carry, step_data):
+            z_prev, x_prev = carry
+            t, valid_t, obs_now, u_now = step_data
+            if u_now is not None:
+                u_now = jnp.where(valid_t[:, None], u_now, 0.0)
+            with numpyro.plate("sequences", num_sequences, dim=-1):
+                logits = _logits(p, kind, z_prev, x_prev, u_now)
+                logits = jnp.where(t == 0, p.log_init, logits)
+                z = numpyro.sample(site + "z", dist.Categorical(logits=logits), infer={"enumerate": "parallel"})
+                loc = jnp.where(
+                    t == 0, p.init_mean[z], jnp.einsum("...ij,...j->...i", p.A[z], x_prev) + p.b[z]
+                )
+                tril = jnp.where(t == 0, init_chol[z], q_chol[z])
+                with handlers.mask(mask=valid_t):
+                    x = numpyro.sample(
+                        site + "x",
+                        dist.MultivariateNormal(loc, scale_tril=tril),
+                        obs=obs_now if self.observed_state else None,
                     )
-                    tril = jnp.where(t == 0, init_chol[z], q_chol[z])
-                    with handlers.mask(mask=valid_t):
-                        x = numpyro.sample(
-                            site + "x",
-                            dist.MultivariateNormal(loc, scale_tril=tril),
-                            obs=obs_now if self.observed_state else None,
+                    if not self.observed_state:
+                        numpyro.sample(
+                            site + "y",
+                            dist.Normal(jnp.einsum("ij,...j->...i", p.C, x) + p.d, jnp.sqrt(p.obs_var)).to_event(1),
+                            obs=obs_now,
                         )
-                        if not self.observed_state:
-                            numpyro.sample(
-                                site + "y",
-                                dist.Normal(jnp.einsum("ij,...j->...i", p.C, x) + p.d, jnp.sqrt(p.obs_var)).to_event(1),
-                                obs=obs_now,
-                            )
-                return (z, x), None
+            return (z, x), None
 
-            init = (jnp.zeros(num_sequences, jnp.result_type(int)), jnp.zeros((num_sequences, d)))
-            xs = (jnp.arange(num_steps), valid.T, obs_t, None if inputs is None else jnp.swapaxes(inputs, 0, 1))
-            scan(step, init, xs, length=num_steps)
+        init = (jnp.zeros(num_sequences, jnp.result_type(int)), jnp.zeros((num_sequences, d)))
+        xs = (jnp.arange(num_steps), valid.T, obs_t, None if inputs is None else jnp.swapaxes(inputs, 0, 1))
+        scan(step, init, xs, length=num_steps)
 
 
 def _logits(

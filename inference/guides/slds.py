@@ -649,11 +649,15 @@ class SLDSGuide:
             SLDS(k, d, transitions=m.transitions, dynamics=m.dynamics, emissions=None), lbfgs_steps=self.lbfgs_steps
         )
         keys = jax.random.split(key_km, self.init_restarts)
-        states = jax.vmap(lambda kk: self._segment(arhmm, kk, key_state, x0, valid, u))(keys)
-        # exact for the observed-state variant (no Monte Carlo): the ARHMM's log joint of the PCA states
-        scores = jax.vmap(lambda s: arhmm.elbo(s, x0, valid, u))(states)
-        best = jnp.argmax(jnp.where(jnp.isfinite(scores), scores, -jnp.inf))
-        state = jax.tree_util.tree_map(lambda a: a[best], states)
+        if self.init_restarts == 1:
+            # the same restart without the vmap over one: batching the ARHMM's loops took ~2 s to trace
+            state = self._segment(arhmm, keys[0], key_state, x0, valid, u)
+        else:
+            states = jax.vmap(lambda kk: self._segment(arhmm, kk, key_state, x0, valid, u))(keys)
+            # exact for the observed-state variant (no Monte Carlo): the ARHMM's log joint of the PCA states
+            scores = jax.vmap(lambda s: arhmm.elbo(s, x0, valid, u))(states)
+            best = jnp.argmax(jnp.where(jnp.isfinite(scores), scores, -jnp.inf))
+            state = jax.tree_util.tree_map(lambda a: a[best], states)
         if not m.observed_state and m.emissions.kind != "identity":
             obs_var = jnp.maximum(obs_var, _noise_from_residual_lag(state.params, state.marginals, x0, valid, C))
         params = state.params._replace(C=C, d=dd, obs_var=obs_var)
