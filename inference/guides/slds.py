@@ -269,8 +269,9 @@ class SLDSGuide:
 
         # the precision of q(x) is the one the last Newton step factorised (at the point it started
         # from): one factorisation per step serves both, where a fresh one at the new mode cost ~10 % of
-        # a sweep. Warm-started, the last step is small and the two agree: on the K = 10 benchmark the
-        # ELBO after 25 sweeps matched to 1e-4 nats per step. With one state and no recurrence the
+        # a sweep. Warm-started, the last step is small and the two agree: on the K = 10 benchmark
+        # (float32) the ELBO after 25 sweeps was -0.7549 against -0.7546, held out -0.7440 against
+        # -0.7435, inside the 4-draw Monte Carlo noise. With one state and no recurrence the
         # precision does not depend on x, so the Kalman-smoother equality is exact either way.
         chol = None
         for _ in range(self.newton_steps):
@@ -447,7 +448,11 @@ class SLDSGuide:
         # every draw and step of the normaliser on one trailing axis, the states leading
         # (:func:`leading_row_normaliser`): [D, N], [K, N], [M, N] with N = B S (T-1)
         rows_shape = (*xs.shape[:2], xs.shape[2] - 1)
-        lead = lambda a: jnp.moveaxis(jnp.broadcast_to(a, (*rows_shape, a.shape[-1])), -1, 0).reshape(a.shape[-1], -1)  # noqa: E731
+
+        def lead(a):
+            """[B or 1, S or 1, T-1, F] -> [F, B S (T-1)]."""
+            return jnp.moveaxis(jnp.broadcast_to(a, (*rows_shape, a.shape[-1])), -1, 0).reshape(a.shape[-1], -1)
+
         x_lead = lead(xs[:, :, :-1])
         row_lead = lead(jnp.sum(pair, axis=-1)[:, None])
         u_lead = None if u is None else lead(u[:, None, 1:])
