@@ -113,7 +113,7 @@ def block_sample(rng_key: jax.Array, chol: BlockCholesky, mean: jax.Array, num_s
 def batch_sample(rng_key: jax.Array, chol: BlockCholesky, mean: jax.Array, num_samples: int) -> jax.Array:
     """[B, S, T, D] draws from B independent chains N(mean_b, J_b^{-1}): ``mean`` [B, T, D], ``chol``
     with a leading [B]. One noise draw for the whole batch (not one vmapped over per-sequence keys),
-    for the compile time :func:`_standard_normal` explains."""
+    for the compile time ``_standard_normal`` explains."""
     eps = _standard_normal(rng_key, (mean.shape[0], num_samples, *mean.shape[1:]), mean.dtype)
     return mean[:, None] + jax.vmap(lambda c, e: jax.vmap(lambda ee: _backward_sub(c, ee))(e))(chol, eps)
 
