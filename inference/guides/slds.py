@@ -498,6 +498,16 @@ class SLDSGuide:
         input-driven transitions)."""
         valid = _mask(obs, mask)
         u = _clean_inputs(inputs, valid)
+        state, k_m = self._e_step(state, obs, valid, u)
+        if self.fixed_params:
+            return state
+        xs = self._draws(k_m, state, valid)
+        return state._replace(params=self._m_step(state, obs, valid, xs, u))
+
+    def _e_step(
+        self, state: SLDSState, obs: jax.Array, valid: jax.Array, u: jax.Array | None
+    ) -> tuple[SLDSState, jax.Array]:
+        """q(z) then q(x) at the state's parameters; also the key of the M-step's draws."""
         key, k_z, k_m = jax.random.split(state.rng_key, 3)
         params = state.params
         observed = self.model.observed_state
@@ -522,10 +532,7 @@ class SLDSGuide:
             z_entropy=ent,
             rng_key=key,
         )
-        if self.fixed_params:
-            return state
-        xs = self._draws(k_m, state, valid)
-        return state._replace(params=self._m_step(state, obs, valid, xs, u))
+        return state, k_m
 
     def init_from_params(
         self,
@@ -716,8 +723,13 @@ class SLDSGuide:
         state = SLDSState(
             p0, x0, zeros_cov, zeros_cov[:, 1:], jnp.zeros(b_), eye_chol, marg, pair, jnp.zeros(b_), key_state
         )
-        state = state._replace(params=arhmm._m_step(state, x0, valid, x0[:, None], u))
-        return jax.lax.fori_loop(0, self.init_arhmm_iters, lambda _, s: arhmm.update(s, x0, valid, u), state)
+        # M, then (E, M) init_arhmm_iters times, as one loop of (E unless first, M): the M-step with
+        # its L-BFGS is compiled once, not twice (~1 s of compile)
+        def sweep(i, s):
+            s = jax.lax.cond(i > 0, lambda s: arhmm._e_step(s, x0, valid, u)[0], lambda s: s, s)
+            return s._replace(params=arhmm._m_step(s, x0, valid, x0[:, None], u))
+
+        return jax.lax.fori_loop(0, self.init_arhmm_iters + 1, sweep, state)
 
     # --- checks and the numpyro guide --------------------------------------------------------
 
