@@ -252,7 +252,8 @@ class SLDSGuide:
         obj = lambda v: self._objective(params, v, y, marg, pair, valid, u)  # noqa: E731
         value_and_grad = jax.value_and_grad(obj)
 
-        def newton(x, _):
+        def newton(x):
+            """One damped Newton step: (new x, the factor of the precision at x)."""
             value, grad = value_and_grad(x)
             chol = block_cholesky(*self._precision_blocks(params, x, marg, pair, valid, u))
             step = block_solve(chol, grad)
@@ -275,7 +276,7 @@ class SLDSGuide:
         # precision does not depend on x, so the Kalman-smoother equality is exact either way.
         chol = None
         for _ in range(self.newton_steps):
-            x, chol = newton(x, None)
+            x, chol = newton(x)
         if chol is None:
             chol = block_cholesky(*self._precision_blocks(params, x, marg, pair, valid, u))
         cov, cross = block_covariances(chol)

@@ -89,26 +89,23 @@ def test_bound_guide_scores_the_guides_elbo_in_numpyro():
         np.testing.assert_allclose(log_p - log_q, elbo, rtol=1e-10)
 
 
-# The K = 4 fit of two tests below; the float32 test runs the same lines in a fresh interpreter.
-_K4_FIT = """
-data = np.load(BENCH)
-y = jnp.asarray(data["y_train"][:25], DTYPE)
-model = SLDS(4, 4, 4, transitions=Transitions("recurrent"))
-# four seeded segmentation restarts inside init: a single k-means start merges two true states
-# for some seeds (accuracy ~0.76), and the best ARHMM objective picks a start that does not
-guide = SLDSGuide(model, num_samples=4, init_arhmm_iters=10, init_restarts=4)
-# one compiled init and one compiled lax.scan of the 12 sweeps (the engine's path)
-fit = CAVI(model, guide).run(jax.random.PRNGKey(0), 12, y, progress_bar=False)
-elbos = -np.asarray(fit.losses) / y.size * 4
-"""
+def fit_k4(dtype) -> tuple[dict, object, np.ndarray]:
+    """The K = 4 fit of the two tests below, in ``dtype`` (the float32 test imports it in a fresh
+    interpreter): (data, the CAVI result, ELBO per step after each sweep)."""
+    data = np.load(BENCH)
+    y = jnp.asarray(data["y_train"][:25], dtype)
+    model = SLDS(4, 4, 4, transitions=Transitions("recurrent"))
+    # four seeded segmentation restarts inside init: a single k-means start merges two true states
+    # for some seeds (accuracy ~0.76), and the best ARHMM objective picks a start that does not
+    guide = SLDSGuide(model, num_samples=4, init_arhmm_iters=10, init_restarts=4)
+    # one compiled init and one compiled lax.scan of the 12 sweeps (the engine's path)
+    fit = CAVI(model, guide).run(jax.random.PRNGKey(0), 12, y, progress_bar=False)
+    return data, fit, -np.asarray(fit.losses) / y.size * 4
 
 
 @pytest.fixture(scope="module")
 def k4_fit():
-    scope = {"np": np, "jnp": jnp, "jax": jax, "SLDS": SLDS, "SLDSGuide": SLDSGuide, "Transitions": Transitions,
-             "CAVI": CAVI, "BENCH": BENCH, "DTYPE": jnp.float64}
-    exec(_K4_FIT, scope)
-    return scope["data"], scope["fit"], scope["elbos"]
+    return fit_k4(jnp.float64)
 
 
 @pytest.mark.slow
@@ -138,17 +135,14 @@ def test_a_float32_fit_is_finite_and_as_good_as_the_float64_one(k4_fit):
     after a float32 fit gave a NaN ELBO: the initial-state M-step's 1e-300 floor is 0 in float32, so
     an unvisited state had pi0 = 0 and the Dirichlet prior's 0 log 0 was NaN."""
     code = (
-        "import json, jax, jax.numpy as jnp, numpy as np\n"
-        "from pathlib import Path\n"
-        "from navsds.inference.cavi import CAVI\n"
-        "from navsds.inference.guides.slds import SLDSGuide\n"
-        "from navsds.models.slds import SLDS, Transitions\n"
-        f"BENCH, DTYPE = Path({str(BENCH)!r}), jnp.float32\n"
-        + _K4_FIT
-        + "print(json.dumps({'dtype': str(fit.state.x_mean.dtype), 'elbos': elbos.tolist()}))\n"
+        "import json, jax.numpy as jnp\n"
+        "from tests.inference.test_slds_guide import fit_k4\n"
+        "_, fit, elbos = fit_k4(jnp.float32)\n"
+        "print(json.dumps({'dtype': str(fit.state.x_mean.dtype), 'elbos': elbos.tolist()}))\n"
     )
     env = {**os.environ, "JAX_ENABLE_X64": "0"}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env=env)
+    repo = Path(__file__).parents[2]
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, env=env, cwd=repo)
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout.strip().splitlines()[-1])
     elbos32 = np.asarray(result["elbos"])
