@@ -3,7 +3,7 @@ the schedule ssm was timed on (initialisation, then 25 Laplace-EM iterations).
 
 ``python bench/rslds.py --data FILE.npz [--iters 25] [--restarts 1]`` prints one JSON line
 (benchmark convention). ssm is not installed: its figures are quoted from the data README.
-Held-out ELBO: 10 E-step sweeps (q(z), q(x)) at the fitted parameters on ``y_test``, then the
+Held-out ELBO: 10 E-step sweeps (q(x), q(z)) at the fitted parameters on ``y_test``, then the
 guide's ELBO (exact Gaussian terms, ``num_samples``-draw Monte Carlo softmax normaliser), per step.
 """
 

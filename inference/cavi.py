@@ -34,6 +34,9 @@ class CAVIGuide(Protocol):
     """What :class:`CAVI` needs of a hand-written guide: ``init``, ``update``, ``elbo`` and ``bind``
     (see the module docstring)."""
 
+    def _scan_one(self, state: Any, args: tuple, kwargs: dict, num_steps: int) -> tuple[Any, jax.Array]:
+        return jax.lax.scan(lambda s, _: self._sweep(s, args, kwargs), state, None, length=num_steps)
+
     def init(self, rng_key: jax.Array, *args: Any, **kwargs: Any) -> Any: ...
 
     def update(self, state: Any, *args: Any, **kwargs: Any) -> Any: ...
@@ -76,6 +79,11 @@ class CAVI:
         self._init_many = jax.jit(jax.vmap(self._init_one, in_axes=(0, None, None)))
         self._step_many = jax.jit(jax.vmap(self._sweep, in_axes=(0, None, None)))
         self._scan_many = jax.jit(self._scan, static_argnames=("num_steps",))
+        # one restart runs unbatched: the same computation, without the batching rules of every
+        # loop (on the rSLDS benchmark a vmap over one restart cost seconds of tracing and compiling)
+        self._init_single = jax.jit(self._init_one)
+        self._step_single = jax.jit(self._sweep)
+        self._scan_single = jax.jit(self._scan_one, static_argnames=("num_steps",))
 
     def _init_one(self, key: jax.Array, args: tuple, kwargs: dict) -> Any:
         return self.guide.init(key, *args, **kwargs)
@@ -88,6 +96,9 @@ class CAVI:
             return jax.vmap(self._sweep, in_axes=(0, None, None))(s, args, kwargs)
 
         return jax.lax.scan(body, states, None, length=num_steps)
+
+    def _scan_one(self, state: Any, args: tuple, kwargs: dict, num_steps: int) -> tuple[Any, jax.Array]:
+        return jax.lax.scan(lambda s, _: self._sweep(s, args, kwargs), state, None, length=num_steps)
 
     def init(self, rng_key: jax.Array, *args: Any, **kwargs: Any) -> Any:
         return self.guide.init(rng_key, *args, **kwargs)
@@ -138,18 +149,28 @@ class CAVI:
         if check is not None:
             check(*args, **kwargs)
         keys = jax.random.split(rng_key, num_restarts)
-        if init_state is not None:
-            states = jax.tree_util.tree_map(lambda x: jnp.stack([x] * num_restarts), init_state)
+        single = num_restarts == 1
+        if single:
+            # unbatched (see __init__); a leading restart axis of one is added for the common code
+            init, step, scan = self._init_single, self._step_single, self._scan_single
+            with_restart_axis = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)  # noqa: E731
         else:
-            states = self._init_many(keys, args, kwargs)
+            init, step, scan = self._init_many, self._step_many, self._scan_many
+            with_restart_axis = lambda tree: tree  # noqa: E731
+        if init_state is not None:
+            states = init_state
+            if not single:
+                states = jax.tree_util.tree_map(lambda x: jnp.stack([x] * num_restarts), init_state)
+        else:
+            states = init(keys[0] if single else keys, args, kwargs)
         interrupted = False
         if progress_bar:
             losses = []
             bar = tqdm(range(num_steps), desc="CAVI", unit="sweep")
             try:
                 for _ in bar:
-                    states, loss = self._step_many(states, args, kwargs)
-                    losses.append(loss)
+                    states, loss = step(states, args, kwargs)
+                    losses.append(with_restart_axis(loss))
                     bar.set_postfix(loss=f"{float(jnp.min(loss)):.4g}", refresh=False)
             except KeyboardInterrupt:
                 interrupted = True
@@ -160,8 +181,9 @@ class CAVI:
                 raise KeyboardInterrupt
             all_losses = jnp.stack(losses, axis=1)
         else:
-            states, all_losses = self._scan_many(states, args, kwargs, num_steps=num_steps)
-            all_losses = all_losses.T
+            states, all_losses = scan(states, args, kwargs, num_steps=num_steps)
+            all_losses = with_restart_axis(all_losses) if single else all_losses.T
+        states = with_restart_axis(states)
         final = jnp.where(jnp.isfinite(all_losses[:, -1]), all_losses[:, -1], jnp.inf)
         best = int(jnp.argmin(final))
         state = jax.tree_util.tree_map(lambda x: x[best], states)

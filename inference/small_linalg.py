@@ -84,14 +84,19 @@ def lower_transpose_solve(factor: jax.Array, b: jax.Array) -> jax.Array:
 
 
 def matmul(a: jax.Array, b: jax.Array) -> jax.Array:
-    """``a @ b`` for ``a`` [..., M, K] and ``b`` [..., K, N] (batch dimensions broadcast), written out
-    entry by entry when M, K and N are all at most :data:`MAX_UNROLLED`: a batched ``dot_general`` of
-    tiny matrices inside a ``lax.scan`` step costs ~100 us on CPU, the unrolled products ~nothing."""
+    """``a @ b`` for ``a`` [..., M, K] and ``b`` [..., K, N] (batch dimensions broadcast), as a sum of
+    K outer products of a column and a row when M, K and N are all at most :data:`MAX_UNROLLED`: a
+    batched ``dot_general`` of tiny matrices inside a ``lax.scan`` step costs ~100 us on CPU, the
+    outer products are elementwise work that XLA fuses. Written entry by entry instead, the same
+    products cost 10x the operations to trace and compile (a 4 x 4 product: ~250 against ~25),
+    for no faster kernel; a broadcast product reduced over K ran 1.8x slower."""
     m, k, n = a.shape[-2], a.shape[-1], b.shape[-1]
     if max(m, k, n) > MAX_UNROLLED:
         return jnp.matmul(a, b)
-    entries = [[sum(a[..., i, q] * b[..., q, j] for q in range(k)) for j in range(n)] for i in range(m)]
-    return _stack(entries)
+    out = a[..., :, 0, None] * b[..., None, 0, :]
+    for q in range(1, k):
+        out = out + a[..., :, q, None] * b[..., None, q, :]
+    return out
 
 
 def matvec(a: jax.Array, v: jax.Array) -> jax.Array:

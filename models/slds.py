@@ -365,7 +365,11 @@ class SLDS:
             with handlers.scope(prefix=self.name, divider="/"):
                 self.sample_params()
 
-        tr = handlers.trace(handlers.substitute(handlers.seed(prior, 0), data=self.site_values(params))).get_trace()
+        # no argument validation: the hyperparameters were checked when the parts were built
+        # (``__post_init__``), and numpyro's checks run eagerly, op by op, at every trace (~1 s the
+        # first time, as every check op compiles; the substituted values are tracers under jit anyway)
+        with numpyro.validation_enabled(False):
+            tr = handlers.trace(handlers.substitute(handlers.seed(prior, 0), data=self.site_values(params))).get_trace()
         return sum(jnp.sum(s["fn"].log_prob(s["value"])) for s in tr.values() if s["type"] == "sample")
 
     def __call__(

@@ -3,19 +3,23 @@ parameters, as a CAVI guide (``init`` / ``update`` / ``elbo`` / ``bind`` / ``che
 
 One sweep, per sequence (all vmapped over the batch):
 
-1. q(z) by forward-backward in log space with the expected potentials
-   ``E_q(x)[log p(x_t | x_{t-1}, z_t)]`` (exact, from the Gaussian moments of q(x)) and
-   ``E_q(x)[log p(z_t | z_{t-1}, x_{t-1})]`` (Monte Carlo over ``num_samples`` draws of q(x): the
-   softmax normaliser has no closed-form expectation);
-2. q(x) = N(mode, J^-1) by Newton's method on ``E_q(z)[log p(x, y, z)]``, which is concave in x: the
+1. q(x) = N(mode, J^-1) by Newton's method on ``E_q(z)[log p(x, y, z)]``, which is concave in x: the
    negative Hessian J is block tridiagonal (dynamics couple neighbours, the recurrence adds a
    block-diagonal softmax curvature), so each step is a block-tridiagonal Cholesky solve (the shape of
    a Kalman smoother), and each step backtracks from the full step (1, 1/2, 1/4, else none) per
    sequence until the objective does not fall. Warm-started from the last sweep, one step per sweep
    (the default) tracks the mode; J is the negative Hessian that step factorised;
+2. q(z) by forward-backward in log space with the expected potentials
+   ``E_q(x)[log p(x_t | x_{t-1}, z_t)]`` (exact, from the Gaussian moments of q(x)) and
+   ``E_q(x)[log p(z_t | z_{t-1}, x_{t-1})]`` (Monte Carlo over ``num_samples`` draws of q(x): the
+   softmax normaliser has no closed-form expectation);
 3. closed-form M-step (MAP under the conjugate priors) of the initial state, dynamics, emissions and
    stationary transitions; L-BFGS on the recurrence weights (log_P, R, r, and the input weights W of
-   input-driven transitions) with the same draws.
+   input-driven transitions) with the same draws as step 2.
+
+q(x) comes first so that the Laplace step appears in one compiled program only (``update``'s):
+``init`` ends with the ARHMM's q(z) and a q(x) centred on the PCA states, which the first sweep's
+Laplace step replaces.
 
 ELBO = E_q[log p(y, x, z | θ)] + H[q(z)] + H[q(x)] + log p(θ), exact except for the expected softmax
 normaliser, which is a ``num_samples``-draw Monte Carlo average (unbiased for that term; the draws
@@ -262,10 +266,12 @@ class SLDSGuide:
             # Under vmap the loop runs until the last sequence is done, so "lower" allows the rounding
             # error of the sum (near the mode a full step changes it by less: in float32 half the
             # sequences would otherwise halve twice for nothing).
+            # (as a do-while from scale 2: the objective appears once in the program, not twice)
             floor = value - 64.0 * jnp.finfo(x.dtype).eps * (1.0 + jnp.abs(value))
             not_done = lambda c: (c[0] > 0.3) & ~(c[1] >= floor)  # noqa: E731  (NaN: not done)
             halve = lambda c: (0.5 * c[0], obj(x + 0.5 * c[0] * step))  # noqa: E731
-            scale, new_value = jax.lax.while_loop(not_done, halve, (jnp.ones((), x.dtype), obj(x + step)))
+            start = (jnp.full((), 2.0, x.dtype), jnp.full((), -jnp.inf, x.dtype))
+            scale, new_value = jax.lax.while_loop(not_done, halve, start)
             return jnp.where(new_value >= floor, x + scale * step, x), chol
 
         # the precision of q(x) is the one the last Newton step factorised (at the point it started
@@ -495,45 +501,52 @@ class SLDSGuide:
     def update(
         self, state: SLDSState, obs: jax.Array, mask: jax.Array | None = None, inputs: jax.Array | None = None
     ) -> SLDSState:
-        """One Laplace-EM sweep: q(z), q(x), then the parameters (``inputs`` [B, T, M]: those of
-        input-driven transitions)."""
+        """One Laplace-EM sweep: q(x), q(z), then the parameters (``inputs`` [B, T, M]: those of
+        input-driven transitions). q(z) and the M-step's recurrence terms share one set of draws
+        of the new q(x): one Monte Carlo objective ascended by both steps."""
         valid = _mask(obs, mask)
         u = _clean_inputs(inputs, valid)
-        state, k_m = self._e_step(state, obs, valid, u)
+        state, xs = self._e_step(state, obs, valid, u)
         if self.fixed_params:
             return state
-        xs = self._draws(k_m, state, valid)
         return state._replace(params=self._m_step(state, obs, valid, xs, u))
 
     def _e_step(
         self, state: SLDSState, obs: jax.Array, valid: jax.Array, u: jax.Array | None
     ) -> tuple[SLDSState, jax.Array]:
-        """q(z) then q(x) at the state's parameters; also the key of the M-step's draws."""
-        key, k_z, k_m = jax.random.split(state.rng_key, 3)
+        """q(x) then q(z) at the state's parameters; also the draws of q(x) [B, S, T, D] that q(z) used.
+
+        q(x) first: ``init`` and ``init_from_params`` then need no Laplace step of their own, and the
+        step compiles once, in ``update``'s program only (~2 s of XLA compile on the K = 10 benchmark)."""
+        key, k_z = jax.random.split(state.rng_key)
         params = state.params
-        observed = self.model.observed_state
+        if not self.model.observed_state:
+            mean, cov, cross, logdet, chol = jax.vmap(lambda *a: self._xstep(params, *a))(
+                state.x_mean, obs, state.marginals, state.pairwise, valid, u
+            )
+            state = state._replace(x_mean=mean, x_cov=cov, x_cross=cross, x_logdet=logdet, x_chol=chol)
         xs = self._draws(k_z, state, valid)
         marg, pair, ent = jax.vmap(lambda *a: self._zstep(params, *a))(
             state.x_mean, state.x_cov, state.x_cross, xs, valid, u
         )
-        if observed:
-            mean, cov, cross, logdet, chol = state.x_mean, state.x_cov, state.x_cross, state.x_logdet, state.x_chol
-        else:
-            mean, cov, cross, logdet, chol = jax.vmap(lambda *a: self._xstep(params, *a))(
-                state.x_mean, obs, marg, pair, valid, u
-            )
-        state = state._replace(
-            x_mean=mean,
-            x_cov=cov,
-            x_cross=cross,
-            x_logdet=logdet,
-            x_chol=chol,
-            marginals=marg,
-            pairwise=pair,
-            z_entropy=ent,
-            rng_key=key,
-        )
-        return state, k_m
+        return state._replace(marginals=marg, pairwise=pair, z_entropy=ent, rng_key=key), xs
+
+    def _emission_belief(
+        self, params: SLDSParams, x0: jax.Array, valid: jax.Array
+    ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, BlockCholesky]:
+        """(mean, cov, cross, logdet, chol) of a proper Gaussian q(x) centred on the initial states
+        ``x0`` [B, T, D]: independent steps with the emissions' precision C^T S^-1 C (ghost N(0, I)
+        at padded steps). The first sweep's Laplace step replaces it; it keeps an initial state a
+        belief whose ELBO is a finite bound."""
+        d = x0.shape[-1]
+        prec = params.C.T @ (params.C / params.obs_var[:, None])
+        w = valid[..., None, None]
+        eye = jnp.eye(d, dtype=x0.dtype)
+        chol_diag = jnp.where(w, jnp.linalg.cholesky(prec), eye)
+        cov = jnp.where(w, jnp.linalg.inv(prec), eye)
+        cross = jnp.zeros((*x0.shape[:2], d, d), x0.dtype)[:, 1:]
+        logdet = jnp.sum(valid, axis=1) * jnp.linalg.slogdet(prec)[1]
+        return x0, cov, cross, logdet, BlockCholesky(chol_diag, cross)
 
     def init_from_params(
         self,
@@ -544,7 +557,8 @@ class SLDSGuide:
         inputs: jax.Array | None = None,
     ) -> SLDSState:
         """A state at given parameters (e.g. fitted ones, on held-out data): x from the least-squares
-        inverse of the emissions, uniform q(z), then one Laplace step."""
+        inverse of the emissions, uniform q(z); the first ``update`` (fixed parameters) starts with
+        the Laplace step."""
         valid = _mask(obs, mask)
         k, d = self.model.num_states, self.model.latent_dim
         b_, t_ = valid.shape
@@ -562,8 +576,7 @@ class SLDSGuide:
         )
         if self.model.observed_state:
             return state
-        u = _clean_inputs(inputs, valid)
-        mean, cov, cross, logdet, chol = jax.vmap(lambda *a: self._xstep(params, *a))(x0, obs, marg, pair, valid, u)
+        mean, cov, cross, logdet, chol = self._emission_belief(params, x0, valid)
         return state._replace(x_mean=mean, x_cov=cov, x_cross=cross, x_logdet=logdet, x_chol=chol)
 
     def _draws(self, key: jax.Array, state: SLDSState, valid: jax.Array) -> jax.Array:
@@ -623,7 +636,8 @@ class SLDSGuide:
         self, rng_key: jax.Array, obs: jax.Array, mask: jax.Array | None = None, inputs: jax.Array | None = None
     ) -> SLDSState:
         """PCA states -> k-means segmentation of (x_t, x_t - x_{t-1}) -> ARHMM EM on the PCA states
-        (the same transitions, exact E-step) -> Laplace q(x) around the PCA states.
+        (the same transitions, exact E-step) -> q(x) centred on the PCA states
+        (the emissions' precision per step; the first ``update`` begins with the Laplace step).
 
         The segmentation is the step that lands in local optima (two true states merged into one
         cluster, which EM then never splits), so it is restarted ``init_restarts`` times side by side
@@ -677,9 +691,7 @@ class SLDSGuide:
         state = state._replace(params=params, rng_key=key_arhmm)
         if m.observed_state:
             return state
-        mean, cov, cross, logdet, chol = jax.vmap(lambda *a: self._xstep(params, *a))(
-            x0, obs, state.marginals, state.pairwise, valid, u
-        )
+        mean, cov, cross, logdet, chol = self._emission_belief(params, x0, valid)
         return state._replace(x_mean=mean, x_cov=cov, x_cross=cross, x_logdet=logdet, x_chol=chol)
 
     def _segment(
