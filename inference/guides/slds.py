@@ -43,6 +43,7 @@ import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
 import optax
+from jax.scipy.linalg import cho_solve
 
 from navsds.inference.hmm import FactoredTransitions, expected_potential, forward_backward, forward_filter
 from navsds.inference.kmeans import kmeans
@@ -64,6 +65,7 @@ from navsds.models.slds import (
     leading_row_normaliser,
     mean_transition_factors,
     polar_factor,
+    spd_inverse,
     transition_curvature,
     transition_log_lik,
     transition_log_probs,
@@ -125,10 +127,10 @@ def expected_dynamics_log_lik(params: SLDSParams, mean: jax.Array, cov: jax.Arra
     - m_{t-1}): <Q_k^-1, cov_t> + <A_k^T Q_k^-1 A_k, cov_{t-1}> - 2 <Q_k^-1 A_k, cross_t>, each an
     inner product of flattened D x D blocks, so one plain [T, D^2] x [D^2, K] product per term."""
     d = params.A.shape[-1]
-    q_inv = jnp.linalg.inv(params.Q)
+    q_inv = spd_inverse(params.Q)
     flat = lambda a: a.reshape(*a.shape[:-2], d * d)  # noqa: E731
     per_state = lambda blocks, maps: flat(blocks) @ flat(maps).T  # noqa: E731  [T, K]
-    first = per_state(cov[0], jnp.linalg.inv(params.init_cov))  # [K]
+    first = per_state(cov[0], spd_inverse(params.init_cov))  # [K]
     rest = (
         per_state(cov[1:], q_inv)
         + per_state(cov[:-1], jnp.swapaxes(params.A, -1, -2) @ q_inv @ params.A)
@@ -233,8 +235,8 @@ class SLDSGuide:
         """Negative Hessian of :meth:`_objective` in x: (diag [T, D, D], lower [T-1, D, D])."""
         d = x.shape[-1]
         w = valid.astype(x.dtype)
-        q_inv = jnp.linalg.inv(params.Q)
-        q0_inv = jnp.linalg.inv(params.init_cov)
+        q_inv = spd_inverse(params.Q)
+        q0_inv = spd_inverse(params.init_cov)
         c_s_c = params.C.T @ (params.C / params.obs_var[:, None])
         k = marg.shape[-1]
         # per-state blocks flattened to [K, D * D] so that each weighting by q(z_t) is one plain matmul
@@ -324,7 +326,8 @@ class SLDSGuide:
         nu = dyn.prior_dof(d)
         psi0 = nu * dyn.noise_var * jnp.eye(d)
         post_prec = s_pp + v0_inv
-        weights = jnp.linalg.solve(post_prec, jnp.swapaxes(s_xp + m0 @ v0_inv, 1, 2)).swapaxes(1, 2)
+        rhs = jnp.swapaxes(s_xp + m0 @ v0_inv, 1, 2)
+        weights = cho_solve((jnp.linalg.cholesky(post_prec), True), rhs).swapaxes(1, 2)  # SPD: no pivoted LU
         scatter = psi0 + s_xx + m0 @ v0_inv @ m0.T - weights @ post_prec @ jnp.swapaxes(weights, 1, 2)
         Q = scatter / (nu - d - 1 + (d + 1) + n_k)[:, None, None]
         Q = 0.5 * (Q + jnp.swapaxes(Q, 1, 2))
@@ -383,7 +386,7 @@ class SLDSGuide:
             s_yp = resid_mean[:, None]
             cols = 1
         post_prec = s_pp + em.weight_precision * jnp.eye(cols)
-        weights = jnp.linalg.solve(post_prec, s_yp.T).T  # [N, cols]
+        weights = cho_solve((jnp.linalg.cholesky(post_prec), True), s_yp.T).T  # [N, cols]
         psi = s_yy - jnp.einsum("ni,ij,nj->n", weights, post_prec, weights)
         a0, b0 = em.noise_shape, em.noise_shape * em.noise_var
         prec = (a0 - 1.0 + 0.5 * (cols + tot)) / (b0 + 0.5 * psi)

@@ -261,3 +261,20 @@ def test_the_fused_sweep_is_update_then_elbo(data, covariance, point_estimate):
     plain = guide.update(state, x, mask)
     np.testing.assert_allclose(fused.mean, plain.mean, rtol=1e-12)
     np.testing.assert_allclose(loss, -guide.elbo(plain, x, mask), rtol=1e-10)
+
+
+def test_one_restart_is_init_then_sweeps_unbatched(data):
+    # the single-restart path (no vmap) is the plain sequence init(split(key, 1)[0]), update, update, ...
+    x = data[:300]
+    model = GMM(empirical_prior(x, 3, "full"), "full")
+    guide = GMMGuide(model)
+    cavi = CAVI(model, guide)
+    fit = cavi.run(jax.random.PRNGKey(3), 5, x, progress_bar=False)
+    state = guide.init(jax.random.split(jax.random.PRNGKey(3), 1)[0], x)
+    losses = []
+    for _ in range(5):
+        state, loss = cavi.update(state, x)
+        losses.append(loss)
+    assert fit.all_losses.shape == (1, 5) and fit.best == 0
+    np.testing.assert_allclose(fit.losses, jnp.stack(losses), rtol=1e-10)
+    np.testing.assert_allclose(fit.state.mean, state.mean, rtol=1e-10)

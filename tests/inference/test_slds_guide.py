@@ -2,6 +2,7 @@
 rising ELBO on a known rSLDS (the shared K = 4 benchmark data, subset), and the K = 10 rSLDS's
 dynamics and recurrence recovered from its true states (the observed-state variant: exact EM)."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -414,3 +415,25 @@ def test_recovers_the_input_weights_of_an_input_driven_rslds(observed):
     # the inputs carry information the recurrence on x cannot: the input-free fit scores lower
     # (measured: by 443 nats observed, 431 latent, over the 2400 steps)
     assert fits[1].losses[-1] < fits[0].losses[-1] - 0.05 * z.size
+
+
+def test_init_ends_with_a_proper_belief_that_the_first_sweep_improves():
+    # init leaves the Laplace step to update (q(x) first): its q(x) is centred on the PCA states
+    # with each valid step's emission precision C^T S^-1 C, a proper Gaussian, so its ELBO is a
+    # finite bound; one sweep's Laplace step (at fixed parameters) must raise it well above
+    rng = np.random.default_rng(5)
+    y = jnp.asarray(np.cumsum(rng.normal(size=(6, 30, 3)), axis=1))
+    mask = jnp.arange(30)[None] < jnp.array([30, 30, 25, 30, 20, 30])[:, None]
+    model = SLDS(2, 2, 3, transitions=Transitions("recurrent"))
+    guide = SLDSGuide(model)
+    state = jax.jit(guide.init)(jax.random.PRNGKey(0), y, mask)
+    p = state.params
+    prec = p.C.T @ (p.C / p.obs_var[:, None])
+    np.testing.assert_allclose(state.x_cov[0, 3], jnp.linalg.inv(prec), rtol=1e-10)
+    np.testing.assert_allclose(state.x_cov[2, 27], jnp.eye(2), rtol=0)  # a padded step: the N(0, I) ghost
+    np.testing.assert_allclose(state.x_logdet, jnp.sum(mask, 1) * jnp.linalg.slogdet(prec)[1], rtol=1e-10)
+    elbo = jax.jit(guide.elbo)
+    first = float(elbo(state, y, mask))
+    swept = jax.jit(dataclasses.replace(guide, fixed_params=True).update)(state, y, mask)
+    after = float(elbo(swept, y, mask))
+    assert np.isfinite(first) and after > first + 1.0, (first, after)
