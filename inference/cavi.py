@@ -34,9 +34,6 @@ class CAVIGuide(Protocol):
     """What :class:`CAVI` needs of a hand-written guide: ``init``, ``update``, ``elbo`` and ``bind``
     (see the module docstring)."""
 
-    def _scan_one(self, state: Any, args: tuple, kwargs: dict, num_steps: int) -> tuple[Any, jax.Array]:
-        return jax.lax.scan(lambda s, _: self._sweep(s, args, kwargs), state, None, length=num_steps)
-
     def init(self, rng_key: jax.Array, *args: Any, **kwargs: Any) -> Any: ...
 
     def update(self, state: Any, *args: Any, **kwargs: Any) -> Any: ...

@@ -546,7 +546,7 @@ class SLDSGuide:
         w = valid[..., None, None]
         eye = jnp.eye(d, dtype=x0.dtype)
         chol_diag = jnp.where(w, jnp.linalg.cholesky(prec), eye)
-        cov = jnp.where(w, jnp.linalg.inv(prec), eye)
+        cov = jnp.where(w, spd_inverse(prec), eye)
         cross = jnp.zeros((*x0.shape[:2], d, d), x0.dtype)[:, 1:]
         logdet = jnp.sum(valid, axis=1) * jnp.linalg.slogdet(prec)[1]
         return x0, cov, cross, logdet, BlockCholesky(chol_diag, cross)

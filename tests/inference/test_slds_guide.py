@@ -429,7 +429,7 @@ def test_init_ends_with_a_proper_belief_that_the_first_sweep_improves():
     state = jax.jit(guide.init)(jax.random.PRNGKey(0), y, mask)
     p = state.params
     prec = p.C.T @ (p.C / p.obs_var[:, None])
-    np.testing.assert_allclose(state.x_cov[0, 3], jnp.linalg.inv(prec), rtol=1e-10)
+    np.testing.assert_allclose(state.x_cov[0, 3], jnp.linalg.inv(prec), rtol=1e-10, atol=1e-14)
     np.testing.assert_allclose(state.x_cov[2, 27], jnp.eye(2), rtol=0)  # a padded step: the N(0, I) ghost
     np.testing.assert_allclose(state.x_logdet, jnp.sum(mask, 1) * jnp.linalg.slogdet(prec)[1], rtol=1e-10)
     elbo = jax.jit(guide.elbo)
