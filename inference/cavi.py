@@ -88,14 +88,13 @@ class CAVI:
     def _sweep(self, state: Any, args: tuple, kwargs: dict) -> tuple[Any, jax.Array]:
         return self.update(state, *args, **kwargs)
 
-    def _scan(self, states: Any, args: tuple, kwargs: dict, num_steps: int) -> tuple[Any, jax.Array]:
-        def body(s, _):
-            return jax.vmap(self._sweep, in_axes=(0, None, None))(s, args, kwargs)
-
-        return jax.lax.scan(body, states, None, length=num_steps)
-
     def _scan_one(self, state: Any, args: tuple, kwargs: dict, num_steps: int) -> tuple[Any, jax.Array]:
+        """``num_steps`` sweeps of one state: (final state, [num_steps] losses)."""
         return jax.lax.scan(lambda s, _: self._sweep(s, args, kwargs), state, None, length=num_steps)
+
+    def _scan(self, states: Any, args: tuple, kwargs: dict, num_steps: int) -> tuple[Any, jax.Array]:
+        """:meth:`_scan_one` of every restart: ([R] final states, [R, num_steps] losses)."""
+        return jax.vmap(lambda s: self._scan_one(s, args, kwargs, num_steps))(states)
 
     def init(self, rng_key: jax.Array, *args: Any, **kwargs: Any) -> Any:
         return self.guide.init(rng_key, *args, **kwargs)
@@ -179,7 +178,7 @@ class CAVI:
             all_losses = jnp.stack(losses, axis=1)
         else:
             states, all_losses = scan(states, args, kwargs, num_steps=num_steps)
-            all_losses = with_restart_axis(all_losses) if single else all_losses.T
+            all_losses = with_restart_axis(all_losses)
         states = with_restart_axis(states)
         final = jnp.where(jnp.isfinite(all_losses[:, -1]), all_losses[:, -1], jnp.inf)
         best = int(jnp.argmin(final))

@@ -561,7 +561,8 @@ class SLDSGuide:
     ) -> SLDSState:
         """A state at given parameters (e.g. fitted ones, on held-out data): x from the least-squares
         inverse of the emissions, uniform q(z); the first ``update`` (fixed parameters) starts with
-        the Laplace step."""
+        the Laplace step. ``inputs`` is taken for the guide's common signature: the state does not
+        depend on it, the updates read the inputs."""
         valid = _mask(obs, mask)
         k, d = self.model.num_states, self.model.latent_dim
         b_, t_ = valid.shape
