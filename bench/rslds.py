@@ -3,6 +3,11 @@ the schedule ssm was timed on (initialisation, then 25 Laplace-EM iterations).
 
 ``python bench/rslds.py --data FILE.npz [--iters 25] [--restarts 1]`` prints one JSON line
 (benchmark convention). ssm is not installed: its figures are quoted from the data README.
+The fit is the user's path, ``CAVI.run`` (one compiled program holding the initialisation and the
+sweep, each sweep followed by its ELBO); a callback times every sweep. ``compile_s`` is XLA's
+compile, ``trace_s`` JAX's tracing and lowering (both from ``jax.monitoring``), ``init_s`` the first
+call less those and one steady sweep, ``navsds_s`` the median of the other sweeps, and ``fit_s``
+everything from the call to the last sweep.
 Held-out ELBO: 10 E-step sweeps (q(x), q(z)) at the fitted parameters on ``y_test``, then the
 guide's ELBO (exact Gaussian terms, ``num_samples``-draw Monte Carlo softmax normaliser), per step.
 """
@@ -10,6 +15,7 @@ guide's ELBO (exact Gaussian terms, ``num_samples``-draw Monte Carlo softmax nor
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
 import json
 import sys
@@ -25,6 +31,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.optimize import linear_sum_assignment  # noqa: E402
 
+from navsds.inference.cavi import CAVI  # noqa: E402
 from navsds.inference.guides.slds import SLDSGuide  # noqa: E402
 from navsds.models.slds import SLDS, Transitions  # noqa: E402
 
@@ -75,6 +82,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--num-samples", type=int, default=4)
     ap.add_argument("--lbfgs-steps", type=int, default=SLDSGuide.lbfgs_steps, help="L-BFGS steps per M-step")
+    ap.add_argument(
+        "--init-arhmm-iters", type=int, default=SLDSGuide.init_arhmm_iters, help="ARHMM EM iterations at initialisation"
+    )
     ap.add_argument("--newton-steps", type=int, default=SLDSGuide.newton_steps, help="Newton steps of q(x) per sweep")
     ap.add_argument("--float32", action="store_true", help="fit in float32 (default float64)")
     ap.add_argument(
@@ -95,26 +105,37 @@ def main() -> None:
     k, d = data["As"].shape[0], data["As"].shape[1]
     model = SLDS(k, d, n, transitions=Transitions(kind))
     guide = SLDSGuide(
-        model, num_samples=args.num_samples, lbfgs_steps=args.lbfgs_steps, newton_steps=args.newton_steps
+        model,
+        num_samples=args.num_samples,
+        lbfgs_steps=args.lbfgs_steps,
+        newton_steps=args.newton_steps,
+        init_arhmm_iters=args.init_arhmm_iters,
     )
     key = jax.random.PRNGKey(args.seed)
+    # the user's path: CAVI.run, one compiled program (initialisation and sweep); the callback times
+    # each sweep (the first call also traces, compiles and initialises)
+    durations: dict[str, float] = collections.defaultdict(float)
+
+    def record(event: str, secs: float, **_) -> None:
+        durations[event] += secs
+
+    jax.monitoring.register_event_duration_secs_listener(record)
+    marks = []
+
+    def mark(i, states, loss):
+        jax.block_until_ready(states)
+        marks.append(time.perf_counter())
+
     t_start = time.perf_counter()
-    init_lowered = jax.jit(guide.init).lower(key, y)
-    init_c = init_lowered.compile()
-    state_shape = init_lowered.out_info  # the state's shapes without tracing init a second time
-    update_c = jax.jit(guide.update).lower(state_shape, y).compile()
-    elbo_c = jax.jit(guide.elbo).lower(state_shape, y).compile()
-    compile_s = time.perf_counter() - t_start
-    t0 = time.perf_counter()
-    state = jax.block_until_ready(init_c(key, y))
-    init_s = time.perf_counter() - t0
-    times = []
-    for _ in range(args.iters):
-        t0 = time.perf_counter()
-        state = jax.block_until_ready(update_c(state, y))
-        times.append(time.perf_counter() - t0)
-    fit_s = compile_s + init_s + sum(times)
-    elbo = float(elbo_c(state, y)) / (b * t)
+    result = CAVI(model, guide).run(key, args.iters, y, progress_bar=False, callback=mark)
+    fit_s = marks[-1] - t_start
+    state = result.state
+    times = np.diff(marks)  # the steady-state sweeps (2nd to last)
+    compile_s = durations["/jax/core/compile/backend_compile_duration"]  # XLA
+    trace_s = sum(durations[f"/jax/core/compile/{e}_duration"] for e in ("jaxpr_trace", "jaxpr_to_mlir_module"))
+    # the first call less its compiling and tracing and one steady sweep: the initialisation
+    init_s = marks[0] - t_start - compile_s - trace_s - float(np.median(times))
+    elbo = -float(result.losses[-1]) / (b * t)
     # held-out: E-steps at the fitted parameters
     scorer = dataclasses.replace(guide, fixed_params=True)
     hk = jax.random.PRNGKey(args.seed + 1)
@@ -136,6 +157,7 @@ def main() -> None:
         "dtype": jnp.dtype(dtype).name,
         "compilation_cache": None if args.compilation_cache is None else str(args.compilation_cache),
         "compile_s": round(compile_s, 3),
+        "trace_s": round(trace_s, 3),
         "init_s": round(init_s, 3),
         "navsds_s": round(float(np.median(times)), 4),
         "unit": "iteration",

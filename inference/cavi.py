@@ -11,9 +11,10 @@ A CAVI guide (see :class:`CAVIGuide`) offers
   exactly as they score an SVI guide.
 
 ``CAVI(model, guide).run(rng_key, num_steps, *args)`` returns the final state and the loss (-ELBO)
-after every sweep, like ``SVI.run``. Sweeps are ``jax.jit``-compiled; without a progress bar the
-whole run is one ``lax.scan``. ``num_restarts`` runs several initialisations side by side (vmapped)
-and keeps the one with the best final ELBO.
+after every sweep, like ``SVI.run``. A run is one ``jax.jit``-compiled program, initialisation
+included: stepped one sweep per call under a progress bar (the first call also initialises), or,
+without one, a single ``lax.scan``. ``num_restarts`` runs several initialisations side by side
+(vmapped) and keeps the one with the best final ELBO.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from typing import Any, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from numpyro.infer import Trace_ELBO
 from tqdm.auto import tqdm
 
@@ -45,6 +47,13 @@ class CAVIGuide(Protocol):
 
 # A guide may also offer ``check_input(*args, **kwargs)``: host-side validation (NaN, shapes, sizes)
 # that CAVI.run calls before compiling, so bad input fails with a clear error instead of a NaN.
+
+
+def _placeholder(shape: jax.ShapeDtypeStruct) -> Any:
+    """Zeros of ``shape``, made on the host: an eager ``jnp.zeros`` compiles a program per shape."""
+    if jax.dtypes.issubdtype(shape.dtype, jax.dtypes.extended):  # typed PRNG keys have no numpy dtype
+        return jnp.zeros(shape.shape, shape.dtype)
+    return np.zeros(shape.shape, shape.dtype)
 
 
 class CAVIRunResult(NamedTuple):
@@ -73,14 +82,20 @@ class CAVI:
         self.guide = guide
         # Compiled once per CAVI object (and per input shape), not per run: the data travel as
         # arguments rather than being closed over, so repeated runs reuse the compilation.
-        self._init_many = jax.jit(jax.vmap(self._init_one, in_axes=(0, None, None)))
-        self._step_many = jax.jit(jax.vmap(self._sweep, in_axes=(0, None, None)))
+        # A run compiles one program, the initialisation and the sweeps together
+        # (:meth:`_start_and_sweep`, :meth:`_init_and_scan`): XLA compiles a kernel that appears
+        # twice in one program once, but never shares kernels across programs, and an
+        # initialisation shares many kernels with the sweep (on the rSLDS benchmark one program held
+        # ~25 % fewer distinct kernels than init, sweep and ELBO compiled apart).
+        self._step_many = jax.jit(jax.vmap(self._start_and_sweep, in_axes=(0, None, 0, None, None)))
         self._scan_many = jax.jit(self._scan, static_argnames=("num_steps",))
+        self._init_scan_many = jax.jit(self._init_and_scan_many, static_argnames=("num_steps",))
         # one restart runs unbatched: the same computation, without the batching rules of every
         # loop (on the rSLDS benchmark a vmap over one restart cost seconds of tracing and compiling)
         self._init_single = jax.jit(self._init_one)
-        self._step_single = jax.jit(self._sweep)
+        self._step_single = jax.jit(self._start_and_sweep)
         self._scan_single = jax.jit(self._scan_one, static_argnames=("num_steps",))
+        self._init_scan_single = jax.jit(self._init_and_scan, static_argnames=("num_steps",))
 
     def _init_one(self, key: jax.Array, args: tuple, kwargs: dict) -> Any:
         return self.guide.init(key, *args, **kwargs)
@@ -88,9 +103,25 @@ class CAVI:
     def _sweep(self, state: Any, args: tuple, kwargs: dict) -> tuple[Any, jax.Array]:
         return self.update(state, *args, **kwargs)
 
+    def _start_and_sweep(
+        self, state: Any, first: jax.Array, key: jax.Array, args: tuple, kwargs: dict
+    ) -> tuple[Any, jax.Array]:
+        """One sweep of ``state`` or, when ``first``, of the initial state from ``key``: the
+        initialisation is compiled into the sweep's program and runs at the first call only."""
+        state = jax.lax.cond(first, lambda: self._init_single(key, args, kwargs), lambda: state)
+        return self._sweep(state, args, kwargs)
+
     def _scan_one(self, state: Any, args: tuple, kwargs: dict, num_steps: int) -> tuple[Any, jax.Array]:
         """``num_steps`` sweeps of one state: (final state, [num_steps] losses)."""
         return jax.lax.scan(lambda s, _: self._sweep(s, args, kwargs), state, None, length=num_steps)
+
+    def _init_and_scan(self, key: jax.Array, args: tuple, kwargs: dict, num_steps: int) -> tuple[Any, jax.Array]:
+        """The initialisation from ``key``, then :meth:`_scan_one`, in one program."""
+        return self._scan_one(self._init_single(key, args, kwargs), args, kwargs, num_steps)
+
+    def _init_and_scan_many(self, keys: jax.Array, args: tuple, kwargs: dict, num_steps: int) -> tuple[Any, jax.Array]:
+        """:meth:`_init_and_scan` of every restart key: ([R] final states, [R, num_steps] losses)."""
+        return jax.vmap(lambda k: self._init_and_scan(k, args, kwargs, num_steps))(keys)
 
     def _scan(self, states: Any, args: tuple, kwargs: dict, num_steps: int) -> tuple[Any, jax.Array]:
         """:meth:`_scan_one` of every restart: ([R] final states, [R, num_steps] losses)."""
@@ -127,15 +158,19 @@ class CAVI:
         num_restarts: int = 1,
         progress_bar: bool = True,
         init_state: Any = None,
+        callback: Callable[[int, Any, jax.Array], None] | None = None,
         **kwargs: Any,
     ) -> CAVIRunResult:
         """Run ``num_steps`` sweeps from ``num_restarts`` initialisations (seeded by ``rng_key``).
 
-        With ``progress_bar`` the sweeps run one compiled step at a time under a tqdm bar and a
-        Ctrl-C returns the last complete state instead of losing the run; without it the run is a
-        single compiled ``lax.scan``. ``init_state`` (one state) skips initialisation. ``args`` and
-        ``kwargs`` are the model's data: arrays (or None), traced, so a second run on data of the
-        same shapes reuses the compiled sweep.
+        With ``progress_bar`` (or a ``callback``) the sweeps run one compiled step at a time, the
+        first one preceded by the initialisation in the same program, under a tqdm bar, and a
+        Ctrl-C returns the last complete state instead of losing the run; without either the whole
+        run, initialisation included, is a single compiled program (a ``lax.scan``). ``callback(i,
+        state, loss)`` is called after sweep ``i`` (0-based; the states and losses with their
+        restart axis), e.g. to save a checkpoint or time the sweeps. ``init_state`` (one state)
+        skips initialisation. ``args`` and ``kwargs`` are the model's data: arrays (or None),
+        traced, so a second run on data of the same shapes reuses the compiled program.
         """
         if num_steps < 1:
             raise ValueError(f"num_steps must be >= 1, got {num_steps}")
@@ -146,27 +181,35 @@ class CAVI:
             check(*args, **kwargs)
         keys = jax.random.split(rng_key, num_restarts)
         single = num_restarts == 1
+        keys = keys[0] if single else keys
         if single:
             # unbatched (see __init__); a leading restart axis of one is added for the common code
-            init, step, scan = self._init_single, self._step_single, self._scan_single
+            step, scan, init_scan = self._step_single, self._scan_single, self._init_scan_single
+            init = self._init_single
             with_restart_axis = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)  # noqa: E731
         else:
-            init, step, scan = self._init_many, self._step_many, self._scan_many
+            step, scan, init_scan = self._step_many, self._scan_many, self._init_scan_many
+            init = jax.vmap(self._init_single, in_axes=(0, None, None))
             with_restart_axis = lambda tree: tree  # noqa: E731
-        if init_state is not None:
-            states = init_state
-            if not single:
-                states = jax.tree_util.tree_map(lambda x: jnp.stack([x] * num_restarts), init_state)
-        else:
-            states = init(keys[0] if single else keys, args, kwargs)
+        first = init_state is None
+        states = init_state
+        if not first and not single:
+            states = jax.tree_util.tree_map(lambda x: jnp.stack([x] * num_restarts), init_state)
         interrupted = False
-        if progress_bar:
+        if progress_bar or callback is not None:
+            if first:
+                # a placeholder of the state's shapes for the first call, whose program initialises
+                # (eval_shape traces the jitted init once: the step's trace reuses it)
+                states = jax.tree_util.tree_map(_placeholder, jax.eval_shape(init, keys, args, kwargs))
             losses = []
-            bar = tqdm(range(num_steps), desc="CAVI", unit="sweep")
+            bar = tqdm(range(num_steps), desc="CAVI", unit="sweep", disable=not progress_bar)
             try:
-                for _ in bar:
-                    states, loss = step(states, args, kwargs)
+                for i in bar:
+                    states, loss = step(states, jnp.asarray(first), keys, args, kwargs)
+                    first = False
                     losses.append(with_restart_axis(loss))
+                    if callback is not None:
+                        callback(i, with_restart_axis(states), with_restart_axis(loss))
                     bar.set_postfix(loss=f"{float(jnp.min(loss)):.4g}", refresh=False)
             except KeyboardInterrupt:
                 interrupted = True
@@ -177,7 +220,10 @@ class CAVI:
                 raise KeyboardInterrupt
             all_losses = jnp.stack(losses, axis=1)
         else:
-            states, all_losses = scan(states, args, kwargs, num_steps=num_steps)
+            if first:
+                states, all_losses = init_scan(keys, args, kwargs, num_steps=num_steps)
+            else:
+                states, all_losses = scan(states, args, kwargs, num_steps=num_steps)
             all_losses = with_restart_axis(all_losses)
         states = with_restart_axis(states)
         final = jnp.where(jnp.isfinite(all_losses[:, -1]), all_losses[:, -1], jnp.inf)

@@ -662,15 +662,18 @@ def transition_curvature(
         a = p @ params.R  # [..., T-1, D]
         curv = (p @ r_outer).reshape(*p.shape[:-1], d, d) - a[..., :, None] * a[..., None, :]
         return jnp.broadcast_to(jnp.sum(row, -1)[..., None, None] * curv, shape)
-    e_rec, e_logits, s, _, _ = _shifted_exponentials(params.trans_logits, rec)
-    mass = e_rec * ((row / s) @ e_logits)  # [..., T-1, K]: sum_i q_i p_ij
-    # R^T p_i = sum_j e_logits[i, j] e_rec[j] R_j / s_i: E is shared by every step, so a plain matmul
-    a = jnp.einsum("ij,...jd->...id", e_logits, e_rec[..., None] * params.R) / s[..., None]  # [..., T-1, K, D]
-    qa = row[..., None] * a
-    # the D x D spread entry by entry: reductions over K of [..., T-1, K] products, no [K, D, D] array
-    spread = [[jnp.sum(qa[..., u] * a[..., v], axis=-1) for v in range(d)] for u in range(d)]
-    spread = jnp.stack([jnp.stack(row_, axis=-1) for row_ in spread], axis=-2)
-    return jnp.broadcast_to((mass @ r_outer).reshape(*mass.shape[:-1], d, d) - spread, shape)
+    # the states on the leading axis, so that every sum over states is one matmul over the long
+    # trailing axis of steps (with the states last, the [K, K] mixing was a batch of tiny matrix
+    # products per step: 3x slower on the K = 10 benchmark)
+    e_rec, e_logits, s, _, _ = _shifted_exponentials(params.trans_logits, jnp.moveaxis(rec, -1, 0), axis=0)
+    q_l = jnp.moveaxis(row, -1, 0)  # [K, ..., T-1]
+    mass = e_rec * _mix(e_logits.T, q_l / s, axis=0)  # sum_i q_i p_ij
+    # R^T p_i = sum_j e_logits[i, j] e_rec[j] R_j / s_i: [K, D, ..., T-1]
+    lift = lambda a: a.reshape(*a.shape, *([1] * (rec.ndim - 1)))  # noqa: E731  [K, D] -> [K, D, 1...]
+    a = _mix(e_logits, lift(params.R) * e_rec[:, None], axis=0) / s[:, None]
+    spread = jnp.sum((q_l[:, None] * a)[:, :, None] * a[:, None, :], axis=0)  # [D, D, ..., T-1]
+    first = _mix(r_outer.T, mass, axis=0).reshape(d, d, *mass.shape[1:])
+    return jnp.broadcast_to(jnp.moveaxis(first - spread, (0, 1), (-2, -1)), shape)
 
 
 def spd_inverse(a: jax.Array) -> jax.Array:

@@ -297,12 +297,21 @@ class SLDSGuide:
     ) -> SLDSParams:
         """MAP parameters given q(z), q(x) and the draws ``xs`` [B, S, T, D] (for the recurrence;
         inputs ``u`` [B, T, M] or None)."""
+        new = self._dynamics_m_step(state)
+        if self.model.emissions is not None:
+            mean, exx = state.x_mean, state.x_cov + _outer(state.x_mean, state.x_mean)
+            C, dd, obs_var = self._emission_m_step(exx, mean, y, valid.astype(y.dtype), state.params)
+            new = new._replace(C=C, d=dd, obs_var=obs_var)
+        return self._transition_m_step(new, state.pairwise, xs, u)
+
+    def _dynamics_m_step(self, state: SLDSState) -> SLDSParams:
+        """MAP initial-state distribution, initial-state probabilities and per-state dynamics given
+        q(z) and the moments of q(x) (the rest of the parameters as in ``state``)."""
         m = self.model
         p = state.params
         dyn = m.dynamics
         d = m.latent_dim
-        w = valid.astype(y.dtype)
-        marg, pair = state.marginals, state.pairwise
+        marg = state.marginals
         mean, cov, cross = state.x_mean, state.x_cov, state.x_cross
         exx = cov + _outer(mean, mean)  # [B, T, D, D]
         exx_prev = cross + _outer(mean[:, 1:], mean[:, :-1])  # E[x_t x_{t-1}^T]
@@ -352,13 +361,7 @@ class SLDSGuide:
         counts0 = jnp.maximum(n0 + conc - 1.0, 0.0)
         floor = jnp.sum(counts0) * jnp.finfo(n0.dtype).tiny / jnp.finfo(n0.dtype).eps
         log_init = jnp.log(counts0 + floor) - jnp.log(jnp.sum(counts0 + floor))
-        C, dd, obs_var = p.C, p.d, p.obs_var
-        if m.emissions is not None:
-            C, dd, obs_var = self._emission_m_step(exx, mean, y, w, p)
-        new = p._replace(
-            log_init=log_init, init_mean=init_mean, init_cov=init_cov, A=A, b=b, Q=Q, C=C, d=dd, obs_var=obs_var
-        )
-        return self._transition_m_step(new, pair, xs, u)
+        return p._replace(log_init=log_init, init_mean=init_mean, init_cov=init_cov, A=A, b=b, Q=Q)
 
     def _emission_m_step(self, exx, mean, y, w, current: SLDSParams):
         em = self.model.emissions
@@ -676,16 +679,14 @@ class SLDSGuide:
             resid_var = jnp.maximum(jnp.trace(cov_y) - jnp.sum(evals[::-1][:d]), 0.0) / obs.shape[-1]
             obs_var = jnp.full(obs.shape[-1], jnp.maximum(resid_var, 1e-3 * jnp.trace(cov_y) / obs.shape[-1]))
             dd = mu
-        arhmm = SLDSGuide(
-            SLDS(k, d, transitions=m.transitions, dynamics=m.dynamics, emissions=None), lbfgs_steps=self.lbfgs_steps
-        )
         keys = jax.random.split(key_km, self.init_restarts)
         if self.init_restarts == 1:
             # the same restart without the vmap over one: batching the ARHMM's loops took ~2 s to trace
-            state = self._segment(arhmm, keys[0], key_state, x0, valid, u)
+            state = self._segment(keys[0], key_state, x0, valid, u)
         else:
-            states = jax.vmap(lambda kk: self._segment(arhmm, kk, key_state, x0, valid, u))(keys)
+            states = jax.vmap(lambda kk: self._segment(kk, key_state, x0, valid, u))(keys)
             # exact for the observed-state variant (no Monte Carlo): the ARHMM's log joint of the PCA states
+            arhmm = SLDSGuide(SLDS(k, d, transitions=m.transitions, dynamics=m.dynamics, emissions=None))
             scores = jax.vmap(lambda s: arhmm.elbo(s, x0, valid, u))(states)
             best = jnp.argmax(jnp.where(jnp.isfinite(scores), scores, -jnp.inf))
             state = jax.tree_util.tree_map(lambda a: a[best], states)
@@ -700,7 +701,6 @@ class SLDSGuide:
 
     def _segment(
         self,
-        arhmm: SLDSGuide,
         key_km: jax.Array,
         key_state: jax.Array,
         x0: jax.Array,
@@ -736,15 +736,27 @@ class SLDSGuide:
             obs_var=jnp.ones(d),
             W=jnp.zeros((k, self.model.transitions.input_dim)) if self.model.transitions.input_dim else None,
         )
+        # The ARHMM's EM steps are the sweep's own q(z) and parameter steps at a q(x) that is a point
+        # mass on the PCA states, in the sweep's shapes: the draws are S copies of the states, and the
+        # zero covariances are hidden from XLA's constant folding. In a program that also sweeps (as
+        # CAVI.run compiles one) they are then the same kernels, which XLA compiles once.
+        num_draws = 1 if self.model.observed_state or self.model.transitions.kind == "stationary" else self.num_samples
+        xs = jnp.broadcast_to(x0[:, None], (b_, num_draws, t_, d))
+        zeros_cov = jax.lax.optimization_barrier(zeros_cov)
         eye_chol = BlockCholesky(zeros_cov + jnp.eye(d), zeros_cov[:, 1:])
         state = SLDSState(
             p0, x0, zeros_cov, zeros_cov[:, 1:], jnp.zeros(b_), eye_chol, marg, pair, jnp.zeros(b_), key_state
         )
+
+        def e_step(s):
+            marg, pair, ent = jax.vmap(lambda *a: self._zstep(s.params, *a))(x0, s.x_cov, s.x_cross, xs, valid, u)
+            return s._replace(marginals=marg, pairwise=pair, z_entropy=ent)
+
         # M, then (E, M) init_arhmm_iters times, as one loop of (E unless first, M): the M-step with
         # its L-BFGS is compiled once, not twice (~1 s of compile)
         def sweep(i, s):
-            s = jax.lax.cond(i > 0, lambda s: arhmm._e_step(s, x0, valid, u)[0], lambda s: s, s)
-            return s._replace(params=arhmm._m_step(s, x0, valid, x0[:, None], u))
+            s = jax.lax.cond(i > 0, e_step, lambda s: s, s)
+            return s._replace(params=self._transition_m_step(self._dynamics_m_step(s), s.pairwise, xs, u))
 
         return jax.lax.fori_loop(0, self.init_arhmm_iters + 1, sweep, state)
 

@@ -278,3 +278,58 @@ def test_one_restart_is_init_then_sweeps_unbatched(data):
     assert fit.all_losses.shape == (1, 5) and fit.best == 0
     np.testing.assert_allclose(fit.losses, jnp.stack(losses), rtol=1e-10)
     np.testing.assert_allclose(fit.state.mean, state.mean, rtol=1e-10)
+
+
+@pytest.mark.parametrize("progress_bar", [True, False])
+@pytest.mark.parametrize("num_restarts", [1, 2])
+def test_a_run_compiles_one_program_that_initialises_and_sweeps(data, progress_bar, num_restarts):
+    # XLA shares kernels only inside one program, so CAVI.run compiles the initialisation into the
+    # sweep's program (stepped: the first call initialises) rather than an init program of its own
+    compiled = []
+
+    def listen(event, secs, fun_name=None, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiled.append(fun_name)
+
+    x = data[:300]
+    model = GMM(empirical_prior(x, 3, "diag"), "diag")
+    cavi = CAVI(model, GMMGuide(model))
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        cavi.run(jax.random.PRNGKey(0), 4, x, num_restarts=num_restarts, progress_bar=progress_bar)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    cavi_programs = {f"jit({m})" for m in dir(CAVI) if m.startswith("_") and callable(getattr(CAVI, m))}
+    programs = [name for name in compiled if name in cavi_programs]
+    scan = "jit(_init_and_scan)" if num_restarts == 1 else "jit(_init_and_scan_many)"
+    assert programs == ["jit(_start_and_sweep)" if progress_bar else scan]
+
+
+@pytest.mark.parametrize("num_restarts", [1, 2])
+def test_the_stepped_run_with_a_callback_equals_the_scanned_run(data, num_restarts):
+    x = data[:300]
+    model = GMM(empirical_prior(x, 3, "diag"), "diag")
+    cavi = CAVI(model, GMMGuide(model))
+    seen = []
+    stepped = cavi.run(jax.random.PRNGKey(2), 6, x, num_restarts=num_restarts, progress_bar=False,
+                       callback=lambda i, states, loss: seen.append((i, loss)))
+    scanned = cavi.run(jax.random.PRNGKey(2), 6, x, num_restarts=num_restarts, progress_bar=False)
+    assert [i for i, _ in seen] == list(range(6))
+    np.testing.assert_allclose(jnp.stack([loss for _, loss in seen], axis=1), stepped.all_losses, rtol=1e-12)
+    np.testing.assert_allclose(stepped.all_losses, scanned.all_losses, rtol=1e-10)
+    np.testing.assert_allclose(stepped.state.mean, scanned.state.mean, rtol=1e-10)
+
+
+def test_a_run_from_a_given_state_does_not_initialise(data):
+    x = data[:300]
+    model = GMM(empirical_prior(x, 3, "diag"), "diag")
+    guide = GMMGuide(model)
+    cavi = CAVI(model, guide)
+    start = guide.init(jax.random.PRNGKey(5), x)
+    for progress_bar in (True, False):
+        fit = cavi.run(jax.random.PRNGKey(9), 3, x, progress_bar=progress_bar, init_state=start)
+        state = start
+        for _ in range(3):
+            state, loss = cavi.update(state, x)
+        np.testing.assert_allclose(fit.losses[-1], loss, rtol=1e-10)
+        np.testing.assert_allclose(fit.state.mean, state.mean, rtol=1e-10)
