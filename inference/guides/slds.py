@@ -36,6 +36,7 @@ is the recurrent ARHMM: q(x) is the data, and the sweep is exact EM with the for
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from typing import ClassVar, NamedTuple
 
 import jax
@@ -221,6 +222,12 @@ class SLDSGuide:
         )
         return post.marginals, post.pairwise, entropy
 
+    @partial(jax.jit, static_argnums=0)
+    def _zstep_batch(self, params, mean, cov, cross, xs, valid, u):
+        """:meth:`_zstep` of every sequence. Jitted (inlined into the caller's program) so that its
+        trace is cached: ``init``'s ARHMM and ``update`` call it with the same shapes, and trace it once."""
+        return jax.vmap(lambda *a: self._zstep(params, *a))(mean, cov, cross, xs, valid, u)
+
     # --- q(x): Laplace ------------------------------------------------------------------------
 
     def _objective(self, params, x, y, marg, pair, valid, u):
@@ -304,6 +311,8 @@ class SLDSGuide:
             new = new._replace(C=C, d=dd, obs_var=obs_var)
         return self._transition_m_step(new, state.pairwise, xs, u)
 
+    # jitted, like _zstep_batch and _transition_m_step: traced once for init's ARHMM and update
+    @partial(jax.jit, static_argnums=0)
     def _dynamics_m_step(self, state: SLDSState) -> SLDSParams:
         """MAP initial-state distribution, initial-state probabilities and per-state dynamics given
         q(z) and the moments of q(x) (the rest of the parameters as in ``state``)."""
@@ -440,6 +449,7 @@ class SLDSGuide:
         prec = (a0 - 1.0 + 0.5 * (1.0 + tot)) / (b0 + 0.5 * psi)
         return C, dd, 1.0 / prec
 
+    @partial(jax.jit, static_argnums=0)
     def _transition_m_step(
         self, params: SLDSParams, pair: jax.Array, xs: jax.Array, u: jax.Array | None
     ) -> SLDSParams:
@@ -532,9 +542,7 @@ class SLDSGuide:
             )
             state = state._replace(x_mean=mean, x_cov=cov, x_cross=cross, x_logdet=logdet, x_chol=chol)
         xs = self._draws(k_z, state, valid)
-        marg, pair, ent = jax.vmap(lambda *a: self._zstep(params, *a))(
-            state.x_mean, state.x_cov, state.x_cross, xs, valid, u
-        )
+        marg, pair, ent = self._zstep_batch(params, state.x_mean, state.x_cov, state.x_cross, xs, valid, u)
         return state._replace(marginals=marg, pairwise=pair, z_entropy=ent, rng_key=key), xs
 
     def _emission_belief(
@@ -749,7 +757,7 @@ class SLDSGuide:
         )
 
         def e_step(s):
-            marg, pair, ent = jax.vmap(lambda *a: self._zstep(s.params, *a))(x0, s.x_cov, s.x_cross, xs, valid, u)
+            marg, pair, ent = self._zstep_batch(s.params, x0, s.x_cov, s.x_cross, xs, valid, u)
             return s._replace(marginals=marg, pairwise=pair, z_entropy=ent)
 
         # M, then (E, M) init_arhmm_iters times, as one loop of (E unless first, M): the M-step with
