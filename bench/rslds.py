@@ -1,7 +1,7 @@
 """Benchmark: Laplace-EM fit of an rSLDS on the shared synthetic data sets (``/work/shared/bench``),
 the schedule ssm was timed on (initialisation, then 25 Laplace-EM iterations).
 
-``python bench/rslds.py --data FILE.npz [--iters 25] [--restarts 1]`` prints one JSON line
+``python bench/rslds.py --data FILE.npz [--iters 25] [--float32] [--num-samples 4]`` prints one JSON line
 (benchmark convention). ssm is not installed: its figures are quoted from the data README.
 The fit is the user's path, ``CAVI.run`` (one compiled program holding the initialisation and the
 sweep, each sweep followed by its ELBO); a callback times every sweep. ``compile_s`` is XLA's

@@ -594,10 +594,20 @@ class SLDSGuide:
         mean, cov, cross, logdet, chol = self._emission_belief(params, x0, valid)
         return state._replace(x_mean=mean, x_cov=cov, x_cross=cross, x_logdet=logdet, x_chol=chol)
 
+    @property
+    def _draws_are_exact(self) -> bool:
+        """Whether one "draw", the mean of q(x), stands for q(x): the transitions do not look at x
+        (stationary) or x is exact (observed states)."""
+        return self.model.observed_state or self.model.transitions.kind == "stationary"
+
+    @property
+    def _num_draws(self) -> int:
+        """S, the draws of q(x) per sweep."""
+        return 1 if self._draws_are_exact else self.num_samples
+
     def _draws(self, key: jax.Array, state: SLDSState, valid: jax.Array) -> jax.Array:
-        """[B, S, T, D] draws of q(x) (S = 1 copies of the data when observed)."""
-        if self.model.observed_state or self.model.transitions.kind == "stationary":
-            # stationary transitions do not look at x; observed states are exact: one "draw"
+        """[B, S, T, D] draws of q(x) (S = :attr:`_num_draws`)."""
+        if self._draws_are_exact:
             return state.x_mean[:, None]
         return batch_sample(key, state.x_chol, state.x_mean, self.num_samples)
 
@@ -748,8 +758,7 @@ class SLDSGuide:
         # mass on the PCA states, in the sweep's shapes: the draws are S copies of the states, and the
         # zero covariances are hidden from XLA's constant folding. In a program that also sweeps (as
         # CAVI.run compiles one) they are then the same kernels, which XLA compiles once.
-        num_draws = 1 if self.model.observed_state or self.model.transitions.kind == "stationary" else self.num_samples
-        xs = jnp.broadcast_to(x0[:, None], (b_, num_draws, t_, d))
+        xs = jnp.broadcast_to(x0[:, None], (b_, self._num_draws, t_, d))
         zeros_cov = jax.lax.optimization_barrier(zeros_cov)
         eye_chol = BlockCholesky(zeros_cov + jnp.eye(d), zeros_cov[:, 1:])
         state = SLDSState(
