@@ -71,6 +71,7 @@ import numpy as np
 from navsds.evaluation.compare import ModelSpec, register_model
 from navsds.evaluation.experiments.table1 import Table1Config, split_agents
 from navsds.evaluation.predictors import TrajectorySet, kinematic_state
+from navsds.inference import flat_random
 from navsds.inference.collapsed import CollapsedSLDS
 from navsds.inference.guides.slds import SLDSGuide
 from navsds.inference.hmm import forward_filter
@@ -163,7 +164,7 @@ def _predictive_median(
         return jax.vmap(last)(jax.vmap(lambda c: dynamics_log_lik(p, c))(ctx), transition_log_probs(p, kind, ctx))
 
     log_z = jax.vmap(filtered)(params)  # [S, A, K]
-    z = jax.random.categorical(k_z, log_z[:, None], axis=-1, shape=(num_draws, num_samples, num_agents))
+    z = flat_random.categorical(k_z, log_z[:, None], axis=-1, shape=(num_draws, num_samples, num_agents))
     x = jnp.broadcast_to(ctx[:, -1], (num_draws, num_samples, *ctx[:, -1].shape))  # [S, n, A, D]
 
     def step(carry: tuple[jax.Array, jax.Array], key: jax.Array) -> tuple[tuple[jax.Array, jax.Array], jax.Array]:

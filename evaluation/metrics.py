@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from navsds.inference import flat_random
 from navsds.models.predictive import TrajectoryMixture, mixture_log_prob
 
 #: Largest allowed ``|Σ_k w_k - 1|`` (float32 sums of 10 weights stay well inside it).
@@ -253,7 +254,7 @@ def _mc_mass(key: jax.Array, weights: jax.Array, means: jax.Array, covs: jax.Arr
     cdf = jnp.cumsum(weights)
     u = jax.random.uniform(k_comp, (num_draws,), means.dtype) * cdf[-1]
     comp = jnp.minimum(jnp.sum(u[:, None] >= cdf[None, :], axis=1), weights.shape[0] - 1)
-    z = jax.random.normal(k_noise, (num_draws, 2), means.dtype)
+    z = flat_random.normal(k_noise, (num_draws, 2), means.dtype)
     # x = μ + L z with L the 2 x 2 Cholesky factor in closed form
     c = covs[comp]
     l00 = jnp.sqrt(c[:, 0, 0])

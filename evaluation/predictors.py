@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from navsds.evaluation.predictive import summarise_samples
+from navsds.inference import flat_random
 from navsds.inference.cavi import CAVI
 from navsds.inference.forecast import predict as slds_predict
 from navsds.inference.guides.conditional_gmm import fit_svi
@@ -97,9 +98,9 @@ def sample_trajectories(
     a = params.log_weights.shape[0]
     draws_per = num_samples * (num_agents if shared else 1)
     k_z, k_x = jax.random.split(rng_key)
-    z = jax.random.categorical(k_z, params.log_weights[:, None, :], shape=(a, draws_per))  # [A, S]
+    z = flat_random.categorical(k_z, params.log_weights[:, None, :], shape=(a, draws_per))  # [A, S]
     mean = jnp.take_along_axis(params.means, z[..., None], axis=1)  # [A, S, D]
-    noise = jax.random.normal(k_x, mean.shape, mean.dtype)
+    noise = flat_random.normal(k_x, mean.shape, mean.dtype)
     if params.covariances.ndim == params.means.ndim + 1:
         chol = jnp.linalg.cholesky(params.covariances) if params.scale_tril is None else params.scale_tril
 
@@ -335,7 +336,7 @@ class ConstantVelocityPredictor:
         mix = TrajectoryMixture(jnp.ones((*mean.shape[:2], 1), mean.dtype), mean[:, :, None], cov[:, :, None])
         samples = None
         if self.num_samples > 0:
-            dv = fitted * jax.random.normal(rng_key, (mean.shape[0], self.num_samples, 1, 2), mean.dtype)
+            dv = fitted * flat_random.normal(rng_key, (mean.shape[0], self.num_samples, 1, 2), mean.dtype)
             samples = mean[:, None] + h[None, None, :, None] * dv
         return Prediction(mix, context, samples)
 

@@ -42,7 +42,6 @@ missing state. All checks are host side (before any compilation), so :func:`cont
 from __future__ import annotations
 
 import dataclasses
-import math
 import operator
 from functools import partial
 from typing import NamedTuple
@@ -51,6 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from navsds.inference import flat_random
 from navsds.inference.guides.slds import SLDSGuide
 from navsds.inference.hmm import forward_filter
 from navsds.models.slds import (
@@ -263,10 +263,6 @@ def context_posterior(
 # --- futures --------------------------------------------------------------------------------------
 
 
-def _flat(sampler, key, shape, dtype):
-    return sampler(key, (math.prod(shape),), dtype).reshape(shape)
-
-
 @partial(jax.jit, static_argnames=("model", "horizon", "num_samples", "observation_noise", "max_gap"))
 def _sample(
     rng_key,
@@ -294,10 +290,10 @@ def _sample(
     k_z, k_x, k_steps = jax.random.split(rng_key, 3)
     # z_C by inverse CDF, one uniform per draw
     cdf = jnp.cumsum(z_probs / jnp.sum(z_probs, -1, keepdims=True), axis=-1)  # [A, K]
-    u = _flat(jax.random.uniform, k_z, batch, cdf.dtype) * cdf[:, -1:]
+    u = flat_random.uniform(k_z, batch, cdf.dtype) * cdf[:, -1:]
     z0 = jnp.minimum(jnp.sum(cdf[:, None, :] <= u[..., None], axis=-1), cdf.shape[-1] - 1)
     x0 = x_mean[:, None, :] + jnp.einsum(
-        "aij,asj->asi", roots, _flat(jax.random.normal, k_x, (*batch, d), x_mean.dtype)
+        "aij,asj->asi", roots, flat_random.normal(k_x, (*batch, d), x_mean.dtype)
     )
     obs_sd = jnp.sqrt(params.obs_var)
 
@@ -310,7 +306,7 @@ def _sample(
         else:
             y = x @ params.C.T + params.d
             if observation_noise:
-                y = y + obs_sd * _flat(jax.random.normal, k_obs, y.shape, y.dtype)
+                y = y + obs_sd * flat_random.normal(k_obs, y.shape, y.dtype)
         return (z, x), y
 
     u_steps = None if inputs is None else jnp.swapaxes(inputs, 0, 1)  # [G + H, A, M]

@@ -11,13 +11,13 @@ an information-form Kalman filter, so every operation is O(T D^3) instead of the
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import cho_solve
 
+from navsds.inference import flat_random
 from navsds.inference.small_linalg import (
     cholesky,
     lower_inverse,
@@ -95,26 +95,19 @@ def block_solve(chol: BlockCholesky, rhs: jax.Array) -> jax.Array:
     return _backward_sub(chol, _forward_sub(chol, rhs))
 
 
-def _standard_normal(rng_key: jax.Array, shape: tuple[int, ...], dtype) -> jax.Array:
-    """N(0, I) noise of ``shape``, drawn flat and reshaped: XLA compiles threefry over a 1-d shape in
-    a fraction of the time it takes for a multi-dimensional or vmapped one (~0.2 s against ~1.3 s for
-    the [300, 4, 91, 4] draws of the Laplace-EM benchmark), at the same run time."""
-    return jax.random.normal(rng_key, (math.prod(shape),), dtype).reshape(shape)
-
-
 def block_sample(rng_key: jax.Array, chol: BlockCholesky, mean: jax.Array, num_samples: int | None = None) -> jax.Array:
     """Draws from N(mean, J^{-1}): ``mean`` [T, D] -> [T, D] (or [S, T, D] with ``num_samples``)."""
     if num_samples is None:
-        return mean + _backward_sub(chol, _standard_normal(rng_key, mean.shape, mean.dtype))
-    eps = _standard_normal(rng_key, (num_samples, *mean.shape), mean.dtype)
+        return mean + _backward_sub(chol, flat_random.normal(rng_key, mean.shape, mean.dtype))
+    eps = flat_random.normal(rng_key, (num_samples, *mean.shape), mean.dtype)
     return mean + jax.vmap(lambda e: _backward_sub(chol, e))(eps)
 
 
 def batch_sample(rng_key: jax.Array, chol: BlockCholesky, mean: jax.Array, num_samples: int) -> jax.Array:
     """[B, S, T, D] draws from B independent chains N(mean_b, J_b^{-1}): ``mean`` [B, T, D], ``chol``
     with a leading [B]. One noise draw for the whole batch (not one vmapped over per-sequence keys),
-    for the compile time ``_standard_normal`` explains."""
-    eps = _standard_normal(rng_key, (mean.shape[0], num_samples, *mean.shape[1:]), mean.dtype)
+    for the compile time :mod:`navsds.inference.flat_random` explains."""
+    eps = flat_random.normal(rng_key, (mean.shape[0], num_samples, *mean.shape[1:]), mean.dtype)
     return mean[:, None] + jax.vmap(lambda c, e: jax.vmap(lambda ee: _backward_sub(c, ee))(e))(chol, eps)
 
 

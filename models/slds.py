@@ -40,7 +40,6 @@ probabilities), :func:`transition_normaliser` (one log normaliser per row and st
 from __future__ import annotations
 
 import functools
-import math
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
 
@@ -53,6 +52,8 @@ from jax.scipy.linalg import cho_solve, solve_triangular
 from jax.scipy.special import logsumexp
 from numpyro import handlers
 from numpyro.contrib.control_flow import scan
+
+from navsds.inference import flat_random
 
 TransitionKind = Literal["stationary", "recurrent", "recurrent_only"]
 EmissionKind = Literal["general", "identity", "orthogonal"]
@@ -465,10 +466,10 @@ def sample_step(
     k = logits.shape[-1]
     weights = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
     cdf = jnp.matmul(weights, jnp.triu(jnp.ones((k, k), weights.dtype)), precision=jax.lax.Precision.HIGHEST)
-    u = jax.random.uniform(k_z, (math.prod(cdf.shape[:-1]),), cdf.dtype).reshape(*cdf.shape[:-1], 1) * cdf[..., -1:]
+    u = flat_random.uniform(k_z, (*cdf.shape[:-1], 1), cdf.dtype) * cdf[..., -1:]
     z = jnp.minimum(jnp.sum(cdf <= u, axis=-1), k - 1)  # min: u * total rounded up to the total
     loc = jnp.einsum("...ij,...j->...i", params.A[z], x_prev) + params.b[z]
-    eps = jax.random.normal(k_x, (math.prod(x_prev.shape),), x_prev.dtype).reshape(x_prev.shape)
+    eps = flat_random.normal(k_x, x_prev.shape, x_prev.dtype)
     return z, loc + jnp.einsum("...ij,...j->...i", jnp.linalg.cholesky(params.Q)[z], eps)
 
 

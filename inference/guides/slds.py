@@ -43,11 +43,11 @@ import jax
 import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
-import optax
 from jax.scipy.linalg import cho_solve
 
 from navsds.inference.hmm import FactoredTransitions, expected_potential, forward_backward, forward_filter
 from navsds.inference.kmeans import kmeans
+from navsds.inference.lbfgs import minimize_lbfgs
 from navsds.inference.lds import (
     BlockCholesky,
     batch_sample,
@@ -324,22 +324,21 @@ class SLDSGuide:
         mean, cov, cross = state.x_mean, state.x_cov, state.x_cross
         exx = cov + _outer(mean, mean)  # [B, T, D, D]
         exx_prev = cross + _outer(mean[:, 1:], mean[:, :-1])  # E[x_t x_{t-1}^T]
-        # dynamics, regressors phi = [x_{t-1}, 1]
-        wk = marg[:, 1:]  # [B, T-1, K]
-        s_pp_xx = jnp.einsum("btk,btij->kij", wk, exx[:, :-1])
-        s_pp_x1 = jnp.einsum("btk,bti->ki", wk, mean[:, :-1])
-        n_k = jnp.einsum("btk->k", wk)
-        s_pp = jnp.concatenate(
+        # every sufficient statistic of the dynamics from one weighted sum of the second moments of
+        # phi_t = [x_{t-1}, 1, x_t] (one reduction instead of six: each is a kernel XLA compiles)
+        ones = jnp.ones((mean.shape[0], mean.shape[1] - 1, 1, 1), mean.dtype)
+        m_prev, m_next = mean[:, :-1, :, None], mean[:, 1:, :, None]
+        phi2 = jnp.concatenate(
             [
-                jnp.concatenate([s_pp_xx, s_pp_x1[:, :, None]], axis=2),
-                jnp.concatenate([s_pp_x1[:, None, :], n_k[:, None, None]], axis=2),
+                jnp.concatenate([exx[:, :-1], m_prev, jnp.swapaxes(exx_prev, -1, -2)], axis=-1),
+                jnp.concatenate([jnp.swapaxes(m_prev, -1, -2), ones, jnp.swapaxes(m_next, -1, -2)], axis=-1),
+                jnp.concatenate([exx_prev, m_next, exx[:, 1:]], axis=-1),
             ],
-            axis=1,
-        )  # [K, D+1, D+1]
-        s_xp = jnp.concatenate(
-            [jnp.einsum("btk,btij->kij", wk, exx_prev), jnp.einsum("btk,bti->ki", wk, mean[:, 1:])[:, :, None]], axis=2
-        )  # [K, D, D+1]
-        s_xx = jnp.einsum("btk,btij->kij", wk, exx[:, 1:])
+            axis=-2,
+        )  # [B, T-1, 2D+1, 2D+1]
+        stats = jnp.einsum("btk,btij->kij", marg[:, 1:], phi2)
+        s_pp, s_xp, s_xx = stats[:, : d + 1, : d + 1], stats[:, d + 1 :, : d + 1], stats[:, d + 1 :, d + 1 :]
+        n_k = stats[:, d, d]
         m0, v0_inv = dyn.weight_prior(d)
         nu = dyn.prior_dof(d)
         psi0 = nu * dyn.noise_var * jnp.eye(d)
@@ -351,15 +350,21 @@ class SLDSGuide:
         Q = 0.5 * (Q + jnp.swapaxes(Q, 1, 2))
         A, b = weights[..., :d], weights[..., d]
         # initial state (Normal-Wishart, prior mean 0)
-        w0 = marg[:, 0]  # [B, K]
-        n0 = jnp.sum(w0, 0)
-        s0 = jnp.einsum("bk,bi->ki", w0, mean[:, 0])
+        # likewise from the second moments of [x_0, 1]
+        m_first = mean[:, 0, :, None]
+        first2 = jnp.concatenate(
+            [
+                jnp.concatenate([exx[:, 0], m_first], axis=-1),
+                jnp.concatenate([jnp.swapaxes(m_first, -1, -2), jnp.ones_like(m_first[:, :1])], axis=-1),
+            ],
+            axis=-2,
+        )  # [B, D+1, D+1]
+        stats0 = jnp.einsum("bk,bij->kij", marg[:, 0], first2)
+        n0, s0 = stats0[:, d, d], stats0[:, :d, d]
         kap = dyn.init_precision + n0
         init_mean = s0 / kap[:, None]
         init_scatter = (
-            nu * dyn.init_var * jnp.eye(d)
-            + jnp.einsum("bk,bij->kij", w0, exx[:, 0])
-            - kap[:, None, None] * _outer(init_mean, init_mean)
+            nu * dyn.init_var * jnp.eye(d) + stats0[:, :d, :d] - kap[:, None, None] * _outer(init_mean, init_mean)
         )
         init_cov = init_scatter / (nu - d - 1 + 1 + n0)[:, None, None]
         init_cov = 0.5 * (init_cov + jnp.swapaxes(init_cov, 1, 2))
@@ -498,17 +503,7 @@ class SLDSGuide:
             return -(fit + prior) / total
 
         theta = (params.trans_logits if tr.kind == "recurrent" else jnp.zeros((k, k)), params.R, params.r, params.W)
-        # backtracking (Armijo) instead of the default zoom search: a few evaluations per step, not ~20
-        opt = optax.lbfgs(linesearch=optax.scale_by_backtracking_linesearch(max_backtracking_steps=8, store_grad=True))
-        value_and_grad = optax.value_and_grad_from_state(loss)
-
-        def body(carry, _):
-            theta, opt_state = carry
-            value, grad = value_and_grad(theta, state=opt_state)
-            updates, opt_state = opt.update(grad, opt_state, theta, value=value, grad=grad, value_fn=loss)
-            return (optax.apply_updates(theta, updates), opt_state), None
-
-        (theta, _), _ = jax.lax.scan(body, (theta, opt.init(theta)), None, length=self.lbfgs_steps)
+        theta = minimize_lbfgs(loss, theta, self.lbfgs_steps).params
         log_p, R, r, W = theta
         return params._replace(trans_logits=log_p, R=R, r=r, W=W)
 
