@@ -30,14 +30,16 @@ def uniform(key: jax.Array, shape: tuple[int, ...], dtype: DTypeLike = float) ->
 
 def categorical(key: jax.Array, logits: jax.Array, axis: int = -1, shape: tuple[int, ...] | None = None) -> jax.Array:
     """``jax.random.categorical(key, logits, axis, shape)`` (with replacement), its Gumbel noise drawn
-    flat: int indices of shape ``shape`` (default the batch shape of ``logits``, ``axis`` removed)."""
+    flat: int indices of shape ``shape`` (default the batch shape of ``logits``, ``axis`` removed,
+    which must broadcast to the trailing dimensions of ``shape``)."""
     logits = jnp.asarray(logits)
     axis = axis % logits.ndim
     batch_shape = logits.shape[:axis] + logits.shape[axis + 1 :]
     shape = batch_shape if shape is None else tuple(shape)
     prefix = len(shape) - len(batch_shape)
-    if prefix < 0 or shape[prefix:] != batch_shape:
-        raise ValueError(f"categorical: shape {shape} must end with the batch shape of logits, {batch_shape}")
+    # as jax.random.categorical: the batch shape broadcasts to the trailing dimensions of shape
+    if prefix < 0 or any(b not in (1, s) for b, s in zip(batch_shape, shape[prefix:], strict=True)):
+        raise ValueError(f"categorical: the batch shape of logits, {batch_shape}, does not broadcast to shape {shape}")
     cat_axis = prefix + axis
     noise_shape = (*shape[:cat_axis], logits.shape[axis], *shape[cat_axis:])
     noise = jax.random.gumbel(key, (math.prod(noise_shape),), logits.dtype).reshape(noise_shape)

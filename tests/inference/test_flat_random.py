@@ -21,7 +21,16 @@ def test_normal_and_uniform_are_jax_randoms_own_draws(shape):
 
 @pytest.mark.parametrize(
     "logits_shape, axis, shape",
-    [((5,), -1, (9,)), ((4, 3), -1, None), ((4, 3), -1, (6, 2, 4)), ((3, 4), 0, (5, 4)), ((2, 3, 4), 1, None)],
+    [
+        ((5,), -1, (9,)),
+        ((4, 3), -1, None),
+        ((4, 3), -1, (6, 2, 4)),
+        ((3, 4), 0, (5, 4)),
+        ((2, 3, 4), 1, None),
+        # singleton batch dimensions broadcast, as in the samplers that call it
+        ((1, 1, 3, 2), -1, (1, 6, 3)),
+        ((1, 1, 4), 2, (1, 7)),
+    ],
 )
 def test_categorical_is_jax_randoms_own_draw(logits_shape, axis, shape):
     logits = jax.random.normal(jax.random.PRNGKey(0), logits_shape)
@@ -39,3 +48,5 @@ def test_categorical_frequencies_follow_the_probabilities():
 def test_a_shape_that_does_not_end_with_the_batch_shape_is_named():
     with pytest.raises(ValueError, match="batch shape"):
         flat_random.categorical(jax.random.PRNGKey(0), jnp.zeros((4, 3)), shape=(4, 2))
+    with pytest.raises(ValueError, match="batch shape"):
+        flat_random.categorical(jax.random.PRNGKey(0), jnp.zeros((4, 3)), shape=(3,))

@@ -295,6 +295,31 @@ def test_expected_dynamics_terms_equal_their_monte_carlo_average():
     assert np.all(np.abs(np.asarray(exact - mc)) < 4 * np.asarray(se) + 1e-9)
 
 
+@pytest.mark.skipif(not BENCH.exists(), reason="shared benchmark data absent")
+def test_the_dynamics_m_step_is_the_map_of_the_expected_log_joint(k4_fit):
+    """The closed-form dynamics M-step (A, b, Q and the initial state's mean and covariance, from one
+    reduction of the second moments) is a stationary point of E_q[log p(x, z | θ)] + log p(θ): the
+    gradients vanish, in the prior's own parameterisation (precisions), at a fitted q(z), q(x)."""
+    state = k4_fit[1].state
+    model = SLDS(4, 4, 4, transitions=Transitions("recurrent"))
+    new = SLDSGuide(model)._dynamics_m_step(state)
+
+    def objective(A, b, prec, init_mean, init_prec):
+        p = new._replace(A=A, b=b, Q=jnp.linalg.inv(prec), init_mean=init_mean, init_cov=jnp.linalg.inv(init_prec))
+        moments = (state.x_mean, state.x_cov, state.x_cross)
+        terms = jax.vmap(lambda m, c, x: expected_dynamics_log_lik(p, m, c, x))(*moments)
+        return jnp.sum(state.marginals * terms) + model.log_prior(p)
+
+    at = (new.A, new.b, jnp.linalg.inv(new.Q), new.init_mean, jnp.linalg.inv(new.init_cov))
+    grads = jax.jit(jax.grad(objective, argnums=(0, 1, 2, 3, 4)))(*at)
+    # 25 sequences x 91 steps: 0.01 off in A gives a gradient > 1 (below); rounding leaves ~1e-10
+    for name, grad in zip(("A", "b", "precision", "initial mean", "initial precision"), grads, strict=True):
+        assert float(jnp.max(jnp.abs(grad))) < 1e-6, name
+    # the check has teeth: 0.01 off in A, the gradient is far from zero
+    off = jax.jit(jax.grad(objective))(new.A + 0.01, *at[1:])
+    assert float(jnp.max(jnp.abs(off))) > 1.0
+
+
 def test_the_lag_one_residual_correlation_reads_the_observation_noise():
     # Noisy states x0 = x + e of a known linear system: the one-step residuals of the true dynamics
     # are correlated at lag one by -A S, whatever the dynamics noise; the estimate recovers S's
