@@ -21,28 +21,18 @@ def _ids(paths: list[Path]) -> list[str]:
     return [p.name for p in paths]
 
 
-@pytest.fixture(scope="module")
-def compilation_cache(tmp_path_factory) -> Path:
-    """One persistent JAX compilation cache for every notebook kernel of the run: notebook 02's Table 1
-    run fits the same models on the same tracks as notebook 01 and reuses what 01 compiled (nearly half
-    of an rSLDS fit's time on 2 cores is XLA compilation)."""
-    return tmp_path_factory.mktemp("jax_cache")
-
-
 def test_there_are_notebooks():
     assert NOTEBOOKS, f"no notebooks under {REPO / 'notebooks'}"
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=_ids(NOTEBOOKS))
-def test_notebook_runs_and_draws(path, tmp_path, monkeypatch, compilation_cache):
+def test_notebook_runs_and_draws(path, tmp_path, monkeypatch):
     # the kernel inherits this environment: no forced backend, so ipykernel's inline backend applies
     monkeypatch.delenv("MPLBACKEND", raising=False)
-    # on the notebooks' small data compiling costs more than running: XLA's optimisation passes are
-    # skipped (the same results to rounding; a third or more off each notebook's time on 2 cores)
-    monkeypatch.setenv("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
-    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(compilation_cache))
-    monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")  # default 1 s: most are quicker
+    # it also inherits conftest.py's compile settings: XLA's expensive passes skipped, and the run's
+    # compilation cache (notebook 02's Table 1 run fits the same models on the same tracks as
+    # notebook 01 and loads what 01 compiled)
     nb = nbformat.read(path, as_version=4)
     client = NotebookClient(
         nb, kernel_name="python3", timeout=CELL_TIMEOUT, resources={"metadata": {"path": str(tmp_path)}}

@@ -1,7 +1,8 @@
 """The ETH/UCY pedestrian benchmark: 8 observed steps, 12 predicted, 2.5 Hz, leave one scene out.
 
 For each of the five scenes (eth, hotel, univ, zara1, zara2), every model is trained on the windows
-of that split's ``train`` files and tested on its ``test`` files (windows as Social-GAN cuts them,
+of that split's ``train`` files (or a seeded subsample of them, ``max_train_windows``) and tested on
+its ``test`` files (windows as Social-GAN cuts them,
 :func:`~navsds.datasets.ethucy.sequence_windows`). Each window is put in the frame of its last
 observed step: origin at that position, x along the last observed displacement (along the whole
 observed displacement when the last one is zero; unrotated when the pedestrian stood still).
@@ -75,6 +76,10 @@ class ETHUCYConfig:
         num_samples: sampled futures per pedestrian for the rSLDS summary (>= 20: the first 20
             are the best-of-20 draws).
         scenes: the held-out scenes to run.
+        hdr_draws: Monte Carlo draws per pedestrian-step for the 90 % coverage
+            (:func:`~navsds.evaluation.metrics.coverage`).
+        max_train_windows: fit on at most this many training windows, a seeded uniform subsample
+            (None: all; a split trains on 20 000 to 40 000).
     """
 
     obs_len: int = 8
@@ -88,6 +93,8 @@ class ETHUCYConfig:
     rslds_restarts: int = 2
     num_samples: int = 300
     summary_components: int = 5
+    hdr_draws: int = 2000
+    max_train_windows: int | None = None
     seed: int = 0
     scenes: tuple[str, ...] = SCENES
     models: tuple[str, ...] = MODELS
@@ -104,6 +111,8 @@ class ETHUCYConfig:
             rslds_restarts=1,
             num_samples=60,
             summary_components=3,
+            hdr_draws=500,
+            max_train_windows=4000,
         )
         base.update(overrides)
         return cls(**base)
@@ -115,6 +124,10 @@ class ETHUCYConfig:
             raise ValueError(f"scenes: unknown {sorted(set(self.scenes) - set(SCENES))}; choose from {SCENES}")
         if self.num_samples < 20:
             raise ValueError(f"num_samples must be >= 20 for the best-of-20 mode, got {self.num_samples}")
+        if self.hdr_draws < 1:
+            raise ValueError(f"hdr_draws must be >= 1, got {self.hdr_draws}")
+        if self.max_train_windows is not None and self.max_train_windows < 1:
+            raise ValueError(f"max_train_windows must be >= 1 or None, got {self.max_train_windows}")
 
 
 def window_frames(positions: np.ndarray, obs_len: int) -> tuple[np.ndarray, np.ndarray]:
@@ -177,12 +190,18 @@ def _predictor(name: str, config: ETHUCYConfig) -> Any:
 
 
 def score_prediction(
-    scene: str, model: str, prediction: Prediction, truth: np.ndarray, rng_key: jax.Array
+    scene: str,
+    model: str,
+    prediction: Prediction,
+    truth: np.ndarray,
+    rng_key: jax.Array,
+    hdr_draws: int = 2000,
 ) -> list[dict[str, Any]]:
-    """The rows of one (scene, model): single and best-of-20 ADE / FDE, NLL and 90 % coverage."""
+    """The rows of one (scene, model): single and best-of-20 ADE / FDE, NLL and 90 % coverage
+    (``hdr_draws`` Monte Carlo draws per pedestrian-step)."""
     true = jnp.asarray(truth[:, prediction.first_step :])
     nll = float(jnp.mean(negative_log_likelihood(prediction.mixture, true)))
-    cov90 = float(coverage(prediction.mixture, true, levels=(0.9,), rng_key=rng_key)[0.9])
+    cov90 = float(coverage(prediction.mixture, true, levels=(0.9,), rng_key=rng_key, num_draws=hdr_draws)[0.9])
     single = most_likely(prediction)
     err = jnp.linalg.norm(single - true, axis=-1)
     rows = [
@@ -238,7 +257,12 @@ def write_outputs(rows: list[dict[str, Any]], config: ETHUCYConfig, out: Path) -
         "# ETH/UCY — 8 observed, 12 predicted steps (2.5 Hz), leave one scene out",
         "",
         f"Scenes done: {', '.join(done) or 'none'}. ADE / FDE in metres; NLL nats per step; coverage90 = "
-        "share of true positions in the 90 % region.",
+        "share of true positions in the 90 % region."
+        + (
+            f" Each split trained on a seeded subsample of at most {config.max_train_windows} windows."
+            if config.max_train_windows is not None
+            else ""
+        ),
         "",
         "| scene | model | mode | ADE | FDE | NLL | coverage90 |",
         "|---|---|---|---|---|---|---|",
@@ -281,6 +305,12 @@ def run_ethucy(
             train = window_set(files["train"], config.obs_len, config.pred_len)
             test = window_set(files["test"], config.obs_len, config.pred_len)
             log.info("%s: %d train, %d test windows", scene, train.num_agents, test.num_agents)
+            if config.max_train_windows is not None and train.num_agents > config.max_train_windows:
+                keep = np.random.default_rng([config.seed, s_index]).choice(
+                    train.num_agents, config.max_train_windows, replace=False
+                )
+                train = train.subset(np.sort(keep))
+                log.info("%s: fitting on a seeded subsample of %d train windows", scene, train.num_agents)
             for m_index, name in enumerate(config.models):
                 bar.set_postfix_str(f"{scene} {name}")
                 k = jax.random.fold_in(jax.random.fold_in(key, s_index), m_index)
@@ -288,7 +318,7 @@ def run_ethucy(
                 predictor = _predictor(name, config)
                 fitted = predictor.fit(train, k_fit)
                 prediction = predictor.predict(fitted, test, config.obs_len, k_pred)
-                rows += score_prediction(scene, name, prediction, test.positions, k_score)
+                rows += score_prediction(scene, name, prediction, test.positions, k_score, config.hdr_draws)
                 bar.update()
             write_outputs(rows, config, out)
     finally:

@@ -84,6 +84,8 @@ class Table1Config:
         rslds_emissions: "observed" (recurrent ARHMM over the measured state, exact EM) or "latent".
         num_samples: sampled futures per agent; summary_components: K of the per-step summary.
         num_fans: test agents drawn in the fan figures.
+        hdr_draws: Monte Carlo draws per agent-step for the HDR mass behind coverage90 and the
+            calibration curve (:func:`~navsds.evaluation.metrics.hdr_mass`).
     """
 
     steps: int = 91
@@ -105,6 +107,7 @@ class Table1Config:
     summary_components: int = 10
     summary_iters: int = 20
     num_fans: int = 3
+    hdr_draws: int = 2000
     agent_types: tuple[str, ...] = AGENT_TYPES
     models: tuple[str, ...] = MODELS
 
@@ -121,6 +124,7 @@ class Table1Config:
             rslds_restarts=1,
             num_samples=100,
             summary_components=3,
+            hdr_draws=500,
         )
         base.update(overrides)
         return cls(**base)
@@ -136,6 +140,8 @@ class Table1Config:
             raise ValueError(f"common_start must be in [1, {self.steps - 1}], got {self.common_start}")
         if max(self.contexts) > self.common_start:
             raise ValueError(f"common_start ({self.common_start}) must be >= every context {self.contexts}")
+        if self.hdr_draws < 1:
+            raise ValueError(f"hdr_draws must be >= 1, got {self.hdr_draws}")
 
     def context(self, model: str) -> int:
         return {"rSLDS-c10": self.contexts[0], "rSLDS-c50": self.contexts[1]}.get(model, 1)
@@ -272,7 +278,8 @@ def score(
         "NCE": np.asarray(normalized_calibration_error(mix, truth)),
         "NLL": np.asarray(negative_log_likelihood(mix, truth)),
     }
-    mass = np.asarray(hdr_mass(mix, truth, jax.random.fold_in(rng_key, 1)))  # inside the u-region iff mass <= u
+    # inside the u-region iff mass <= u
+    mass = np.asarray(hdr_mass(mix, truth, jax.random.fold_in(rng_key, 1), config.hdr_draws))
     per_step_values["coverage90"] = (mass <= 0.9).astype(float)
     step = np.arange(1, config.steps)
     rows: list[dict[str, Any]] = []

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from navsds.datasets.ethucy import leave_one_out
+from navsds.evaluation.experiments import ethucy
 from navsds.evaluation.experiments.ethucy import (
     CSV_COLUMNS,
     ETHUCYConfig,
@@ -106,4 +107,42 @@ def test_the_runner_writes_every_model_and_mode_for_a_scene(eth_ucy, tmp_path):
     # "stand still"), so only the conditioned models' single guesses are held to that bound
     assert all(by[(m, "best20")]["ADE"] < 1.0 for m in ("CV", "GMM", "cGMM", "rSLDS"))
     assert all(by[(m, "single")]["ADE"] < 1.0 for m in ("CV", "cGMM", "rSLDS"))
-    assert "Trajectron++" in (tmp_path / "ethucy.md").read_text()
+    md = (tmp_path / "ethucy.md").read_text()
+    assert "Trajectron++" in md
+    assert "subsample of at most 4000 windows" in md  # the quick run fits on a subsample of hotel's 29 152
+
+
+def test_the_training_subsample_is_seeded_and_of_the_asked_size(eth_ucy, tmp_path, monkeypatch):
+    seen = []
+
+    class Recording(ConstantVelocityPredictor):
+        def fit(self, train, rng_key):
+            seen.append(train.positions)
+            return super().fit(train, rng_key)
+
+    monkeypatch.setattr(ethucy, "ConstantVelocityPredictor", Recording)
+    for seed in (0, 0, 1):
+        run_ethucy(
+            eth_ucy,
+            tmp_path,
+            ETHUCYConfig(scenes=("hotel",), models=("CV",), max_train_windows=500, seed=seed),
+            progress=False,
+        )
+    assert [len(p) for p in seen] == [500, 500, 500]
+    np.testing.assert_array_equal(seen[0], seen[1])
+    assert not np.array_equal(seen[0], seen[2])
+    everything = window_set(leave_one_out(eth_ucy, "hotel")["train"], 8, 12).positions
+    # the windows are the split's own, each once
+    rows = {w.tobytes() for w in everything}
+    assert all(w.tobytes() in rows for w in seen[0]) and len({w.tobytes() for w in seen[0]}) == 500
+
+
+def test_bad_settings_are_named():
+    with pytest.raises(ValueError, match="models"):
+        ETHUCYConfig(models=("CV", "LSTM"))
+    with pytest.raises(ValueError, match="num_samples"):
+        ETHUCYConfig(num_samples=10)
+    with pytest.raises(ValueError, match="hdr_draws"):
+        ETHUCYConfig(hdr_draws=0)
+    with pytest.raises(ValueError, match="max_train_windows"):
+        ETHUCYConfig(max_train_windows=0)

@@ -39,6 +39,7 @@ def test_scan_names_the_occluder():
 
 
 @pytest.mark.real_data
+@pytest.mark.usefixtures("fully_optimised")
 def test_av2_validation_numbers(shared_data):
     scene = next(iter_scenes(shared_data("argoverse2") / "sensor" / "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"))
     result = validate_av2([scene], reach=20.0)

@@ -142,6 +142,8 @@ def test_bad_input_is_a_clear_error(scenes, tmp_path):
         Table1Config(models=("GMM", "LSTM"))
     with pytest.raises(ValueError, match="common_start"):
         Table1Config(common_start=20)
+    with pytest.raises(ValueError, match="hdr_draws"):
+        Table1Config(hdr_draws=0)
     slow = [replace(scenes[0], tracks=replace(scenes[0].tracks, dt=0.4))]
     with pytest.raises(ValueError, match="time step"):
         run_table1(slow, tmp_path, Table1Config.quick(), progress=False)

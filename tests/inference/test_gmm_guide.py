@@ -87,7 +87,9 @@ def test_closed_form_elbo_agrees_with_numpyro_monte_carlo(covariance):
 
 @pytest.mark.parametrize("covariance", ["full", "diag"])
 @pytest.mark.parametrize("method", ["cavi", "em", "svi"])
-def test_parameters_are_recovered_up_to_permutation(covariance, method):
+def test_parameters_are_recovered_up_to_permutation(covariance, method, request):
+    if method == "svi":  # 3000 gradient steps: the running, not the compiling, is the cost
+        request.getfixturevalue("fully_optimised")
     data, _ = sample_mixture(2000, covariance=covariance)
     model = GMM(weak_prior(data, 3, covariance), covariance)
     guide = GMMGuide(model, point_estimate=(method == "em"))

@@ -11,6 +11,7 @@ from navsds.inference.guides.pedestrian import PedestrianGuide
 from tests.models.test_pedestrian import enumerated_log_joint, tiny_case
 
 
+@pytest.mark.usefixtures("fully_optimised")
 @pytest.mark.parametrize("flag", [[0, 0, 0], [0, 1, 1]])
 def test_cavi_belief_is_the_enumerated_posterior(flag):
     model, inputs = tiny_case(flag, obs_at=(6.0, -4.0))  # seen where the cell is visible

@@ -154,6 +154,7 @@ def test_a_float32_fit_is_finite_and_as_good_as_the_float64_one(k4_fit):
 
 
 @pytest.mark.slow
+@pytest.mark.usefixtures("fully_optimised")
 def test_recovers_the_k10_rslds_dynamics_and_recurrence_from_its_states():
     # The shared K = 10 data set (300 sequences x 91 steps, D = 4) with its true continuous states:
     # the observed-state rSLDS, fitted by exact EM. Measured: state accuracy 0.991, largest error of
@@ -350,6 +351,7 @@ def test_the_lag_one_residual_correlation_reads_the_observation_noise():
 
 
 @pytest.mark.skipif(not BENCH_K10.exists(), reason="shared benchmark data absent")
+@pytest.mark.usefixtures("fully_optimised")
 def test_initialisation_finds_the_observation_noise_when_pca_keeps_every_direction():
     # N = D = 4: PCA leaves no residual. The true emission variance is 0.05 in every coordinate;
     # the PCA floor alone started at 0.004, which Laplace-EM took ~40 sweeps to climb out of
