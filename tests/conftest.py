@@ -11,34 +11,32 @@ REPO = Path(__file__).resolve().parents[1]
 
 # On the tests' small data XLA's compile is two thirds of the run's time on 2 cores (measured over the
 # whole suite), so its expensive LLVM passes are skipped: the same programs, the same results to
-# rounding, a third off the run. The benchmarks (bench/) and the command line compile fully; set
+# rounding, a fifth off the run. The benchmarks (bench/) and the command line compile fully; set
 # JAX_DISABLE_MOST_OPTIMIZATIONS=0 to run the tests on fully optimised programs.
+#
 # One persistent XLA compilation cache for the whole run, read and written by every xdist worker and
 # inherited (through the environment, hence set before jax is imported) by the notebook kernels and
 # the command-line subprocesses. Many tests fit the same model at the same shapes in another
-# process, or through a freshly built jitted closure, and on 2 cores compiling is most of their
-# time. It lives in pytest's cache folder, so a clean clone starts cold; the file lock keeps the
-# workers' reads and writes apart and bounds the folder's size.
-_COMPILE_SETTINGS = {
-    "JAX_DISABLE_MOST_OPTIMIZATIONS": "1",
-    "JAX_COMPILATION_CACHE_DIR": str(REPO / ".pytest_cache" / "jax-compilation"),
-    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.1",  # default 1 s: most are quicker
-    "JAX_COMPILATION_CACHE_MAX_SIZE": str(2 * 2**30),  # bytes
+# process, or through a freshly built jitted closure. It lives in pytest's cache folder, so a clean
+# clone starts cold; the file lock keeps the workers' reads and writes apart and bounds its size.
+_COMPILE_SETTINGS = {  # environment variable: (default, type of jax's option of the same name)
+    "JAX_DISABLE_MOST_OPTIMIZATIONS": ("1", lambda v: v.lower() not in ("0", "false")),
+    "JAX_COMPILATION_CACHE_DIR": (str(REPO / ".pytest_cache" / "jax-compilation"), str),
+    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": ("0.1", float),  # default 1 s: most are quicker
+    "JAX_COMPILATION_CACHE_MAX_SIZE": (str(2 * 2**30), int),  # bytes
 }
-for _name, _value in _COMPILE_SETTINGS.items():
-    os.environ.setdefault(_name, _value)
+for _name, (_default, _) in _COMPILE_SETTINGS.items():
+    os.environ.setdefault(_name, _default)
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
 # and in this process even if a plugin imported jax before this file set the environment
-_DISABLE_MOST_OPTIMIZATIONS = os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"].lower() not in ("0", "false")
-jax.config.update("jax_disable_most_optimizations", _DISABLE_MOST_OPTIMIZATIONS)
-jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-jax.config.update(
-    "jax_persistent_cache_min_compile_time_secs", float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"])
+for _name, (_, _parse) in _COMPILE_SETTINGS.items():
+    jax.config.update(_name.lower(), _parse(os.environ[_name]))
+_DISABLE_MOST_OPTIMIZATIONS = _COMPILE_SETTINGS["JAX_DISABLE_MOST_OPTIMIZATIONS"][1](
+    os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"]
 )
-jax.config.update("jax_compilation_cache_max_size", int(os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"]))
 
 # Inference tests compare closed forms with Monte Carlo and check monotone objectives to float
 # precision; they run in double precision (the library itself works in whatever JAX is set to).
