@@ -8,6 +8,9 @@ sweep, each sweep followed by its ELBO); a callback times every sweep. ``compile
 compile, ``trace_s`` JAX's tracing and lowering (both from ``jax.monitoring``), ``init_s`` the first
 call less those and one steady sweep, ``navsds_s`` the median of the other sweeps, and ``fit_s``
 everything from the call to the last sweep.
+ssm's end-to-end figure is its initialisation plus its 25 iterations (``96.3 + 303.5`` s for K=10
+recurrent: the README's fit column is the iterations alone, 25 x 11.89 s plus ~6 s), the same span as
+``fit_s``; ``fit_speedup_vs_reference`` keeps the stricter comparison against the iterations alone.
 Held-out ELBO: 10 E-step sweeps (q(x), q(z)) at the fitted parameters on ``y_test``, then the
 guide's ELBO (exact Gaussian terms, ``num_samples``-draw Monte Carlo softmax normaliser), per step.
 """
@@ -168,6 +171,8 @@ def main() -> None:
         "speedup_vs_reference": round(ref[0] / float(np.median(times)), 1) if ref else None,
         "baseline_reference_fit_s": ref[2] if ref else None,
         "fit_speedup_vs_reference": round(ref[2] / fit_s, 1) if ref else None,
+        "baseline_reference_end_to_end_s": round(ref[1] + ref[2], 1) if ref else None,
+        "end_to_end_speedup_vs_reference": round((ref[1] + ref[2]) / fit_s, 1) if ref else None,
         "elbo_per_step": round(elbo, 4),
         "heldout_elbo_per_step": round(held, 4),
         "heldout_estimator": f"10 E-step sweeps at fitted params; exact Gaussian terms, {args.num_samples}-draw MC "

@@ -56,6 +56,12 @@ def _placeholder(shape: jax.ShapeDtypeStruct) -> Any:
     return np.zeros(shape.shape, shape.dtype)
 
 
+def _first_key(rng_key: jax.Array) -> jax.Array:
+    """The key of a run's single restart, ``split(rng_key, 1)[0]``: split inside the compiled program,
+    where an eager split would compile a program of its own."""
+    return jax.random.split(rng_key, 1)[0]
+
+
 class CAVIRunResult(NamedTuple):
     """Result of :meth:`CAVI.run`.
 
@@ -93,9 +99,14 @@ class CAVI:
         # one restart runs unbatched: the same computation, without the batching rules of every
         # loop (on the rSLDS benchmark a vmap over one restart cost seconds of tracing and compiling)
         self._init_single = jax.jit(self._init_one)
-        self._step_single = jax.jit(self._start_and_sweep)
+        self._init_single_from_run_key = jax.jit(self._init_from_run_key)
+        self._step_single = jax.jit(self._start_and_sweep_from_run_key)
         self._scan_single = jax.jit(self._scan_one, static_argnames=("num_steps",))
-        self._init_scan_single = jax.jit(self._init_and_scan, static_argnames=("num_steps",))
+        self._init_scan_single = jax.jit(self._init_and_scan_from_run_key, static_argnames=("num_steps",))
+        # host-side helpers, one small program each for the whole state (an eager op per leaf would
+        # compile one per leaf shape)
+        self._add_restart_axis = jax.jit(self._with_restart_axis)
+        self._select_restart = jax.jit(self._take_restart)
 
     def _init_one(self, key: jax.Array, args: tuple, kwargs: dict) -> Any:
         return self.guide.init(key, *args, **kwargs)
@@ -110,6 +121,28 @@ class CAVI:
         initialisation is compiled into the sweep's program and runs at the first call only."""
         state = jax.lax.cond(first, lambda: self._init_single(key, args, kwargs), lambda: state)
         return self._sweep(state, args, kwargs)
+
+    def _init_from_run_key(self, run_key: jax.Array, args: tuple, kwargs: dict) -> Any:
+        return self._init_one(_first_key(run_key), args, kwargs)
+
+    def _start_and_sweep_from_run_key(
+        self, state: Any, first: jax.Array, run_key: jax.Array, args: tuple, kwargs: dict
+    ) -> tuple[Any, jax.Array]:
+        """:meth:`_start_and_sweep` of a run's single restart, its key split from ``run_key`` here."""
+        return self._start_and_sweep(state, first, _first_key(run_key), args, kwargs)
+
+    def _init_and_scan_from_run_key(
+        self, run_key: jax.Array, args: tuple, kwargs: dict, num_steps: int
+    ) -> tuple[Any, jax.Array]:
+        return self._init_and_scan(_first_key(run_key), args, kwargs, num_steps)
+
+    @staticmethod
+    def _with_restart_axis(tree: Any) -> Any:
+        return jax.tree_util.tree_map(lambda x: x[None], tree)
+
+    @staticmethod
+    def _take_restart(tree: Any, index: jax.Array) -> Any:
+        return jax.tree_util.tree_map(lambda x: x[index], tree)
 
     def _scan_one(self, state: Any, args: tuple, kwargs: dict, num_steps: int) -> tuple[Any, jax.Array]:
         """``num_steps`` sweeps of one state: (final state, [num_steps] losses)."""
@@ -179,14 +212,18 @@ class CAVI:
         check = getattr(self.guide, "check_input", None)
         if check is not None:
             check(*args, **kwargs)
-        keys = jax.random.split(rng_key, num_restarts)
         single = num_restarts == 1
-        keys = keys[0] if single else keys
+        # one restart starts from split(rng_key, 1)[0], split inside its compiled program
+        keys = rng_key if single else jax.random.split(rng_key, num_restarts)
+        # Host-side work between the compiled calls stays off the device: an eager jnp operation
+        # compiles a small program for every new shape (~10-40 ms each on a 2-core host), and a
+        # per-leaf expand or index of the state would compile one per leaf.
         if single:
-            # unbatched (see __init__); a leading restart axis of one is added for the common code
+            # unbatched (see __init__); the restart axis of one is added (for the callback) in one
+            # compiled program for the whole state
             step, scan, init_scan = self._step_single, self._scan_single, self._init_scan_single
-            init = self._init_single
-            with_restart_axis = lambda tree: jax.tree_util.tree_map(lambda x: x[None], tree)  # noqa: E731
+            init = self._init_single_from_run_key
+            with_restart_axis = self._add_restart_axis
         else:
             step, scan, init_scan = self._step_many, self._scan_many, self._init_scan_many
             init = jax.vmap(self._init_single, in_axes=(0, None, None))
@@ -205,12 +242,13 @@ class CAVI:
             bar = tqdm(range(num_steps), desc="CAVI", unit="sweep", disable=not progress_bar)
             try:
                 for i in bar:
-                    states, loss = step(states, jnp.asarray(first), keys, args, kwargs)
+                    states, loss = step(states, np.asarray(first), keys, args, kwargs)
                     first = False
-                    losses.append(with_restart_axis(loss))
+                    loss = np.asarray(loss).reshape(-1)  # [restarts], on the host
+                    losses.append(loss)
                     if callback is not None:
-                        callback(i, with_restart_axis(states), with_restart_axis(loss))
-                    bar.set_postfix(loss=f"{float(jnp.min(loss)):.4g}", refresh=False)
+                        callback(i, with_restart_axis(states), jnp.asarray(loss))
+                    bar.set_postfix(loss=f"{float(np.min(loss)):.4g}", refresh=False)
             except KeyboardInterrupt:
                 interrupted = True
                 log.warning("CAVI interrupted after %d of %d sweeps; returning the last state", len(losses), num_steps)
@@ -218,15 +256,14 @@ class CAVI:
                 bar.close()
             if not losses:
                 raise KeyboardInterrupt
-            all_losses = jnp.stack(losses, axis=1)
+            all_losses = np.stack(losses, axis=1)
         else:
             if first:
                 states, all_losses = init_scan(keys, args, kwargs, num_steps=num_steps)
             else:
                 states, all_losses = scan(states, args, kwargs, num_steps=num_steps)
-            all_losses = with_restart_axis(all_losses)
-        states = with_restart_axis(states)
-        final = jnp.where(jnp.isfinite(all_losses[:, -1]), all_losses[:, -1], jnp.inf)
-        best = int(jnp.argmin(final))
-        state = jax.tree_util.tree_map(lambda x: x[best], states)
-        return CAVIRunResult(state, all_losses[best], all_losses, best, interrupted)
+            all_losses = np.asarray(all_losses).reshape(num_restarts, num_steps)
+        final = np.where(np.isfinite(all_losses[:, -1]), all_losses[:, -1], np.inf)
+        best = int(np.argmin(final))
+        state = states if single else self._select_restart(states, best)
+        return CAVIRunResult(state, jnp.asarray(all_losses[best]), jnp.asarray(all_losses), best, interrupted)

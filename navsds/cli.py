@@ -302,7 +302,11 @@ def build_parser() -> argparse.ArgumentParser:
     table1.add_argument("--format", choices=FORMATS, default="auto", help="source format (default: detect)")
     table1.add_argument("--out", default="table1", help="output folder (default ./table1)")
     table1.add_argument("--seed", type=int, default=0, help="split and model seed (0)")
-    table1.add_argument("--quick", action="store_true", help="fewer components, iterations and samples")
+    table1.add_argument(
+        "--quick",
+        action="store_true",
+        help="fewer components, iterations, samples and coverage draws (Table1Config.quick)",
+    )
     table1.add_argument("--scenes", type=int, default=24, help="synthetic scenes without --data (24)")
     table1.add_argument(
         "--vehicles",
@@ -363,7 +367,12 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("eth", "hotel", "univ", "zara1", "zara2"),
         help="held-out scenes to run (default all five)",
     )
-    ethucy.add_argument("--quick", action="store_true", help="fewer components, iterations and samples")
+    ethucy.add_argument(
+        "--quick",
+        action="store_true",
+        help="fewer components, iterations, samples and coverage draws, and a seeded subsample of the "
+        "training windows (ETHUCYConfig.quick)",
+    )
     ethucy.set_defaults(run=_ethucy)
     return parser
 

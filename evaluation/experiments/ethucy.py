@@ -101,6 +101,8 @@ class ETHUCYConfig:
 
     @classmethod
     def quick(cls, **overrides: Any) -> ETHUCYConfig:
+        """A smaller run (fewer components, iterations, samples and coverage draws, and a seeded
+        subsample of the training windows) for smoke tests and demos."""
         base = dict(
             num_components=4,
             num_states=3,

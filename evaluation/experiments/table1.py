@@ -113,7 +113,7 @@ class Table1Config:
 
     @classmethod
     def quick(cls, **overrides: Any) -> Table1Config:
-        """A smaller run (fewer components, iterations and samples) for smoke tests and demos."""
+        """A smaller run (fewer components, iterations, samples and coverage draws) for smoke tests and demos."""
         base = dict(
             num_components=5,
             num_states=4,

@@ -303,8 +303,37 @@ def test_a_run_compiles_one_program_that_initialises_and_sweeps(data, progress_b
         jax.monitoring.unregister_event_duration_listener(listen)
     cavi_programs = {f"jit({m})" for m in dir(CAVI) if m.startswith("_") and callable(getattr(CAVI, m))}
     programs = [name for name in compiled if name in cavi_programs]
-    scan = "jit(_init_and_scan)" if num_restarts == 1 else "jit(_init_and_scan_many)"
-    assert programs == ["jit(_start_and_sweep)" if progress_bar else scan]
+    if num_restarts == 1:
+        fit = "jit(_start_and_sweep_from_run_key)" if progress_bar else "jit(_init_and_scan_from_run_key)"
+        assert programs == [fit]
+    else:
+        fit = "jit(_start_and_sweep)" if progress_bar else "jit(_init_and_scan_many)"
+        # besides the small program that picks out the best restart's state (compiled once per
+        # state structure, so an earlier run in this process may have compiled it)
+        assert [name for name in programs if name != "jit(_take_restart)"] == [fit]
+
+
+def test_a_run_compiles_no_small_programs_of_its_own(data):
+    # an eager jnp operation between the compiled calls compiles a program for every new shape
+    # (tens of ms each on a 2-core host); CAVI.run keeps its host-side work in numpy
+    x = data[:300]
+    model = GMM(empirical_prior(x, 3, "diag"), "diag")
+    cavi = CAVI(model, GMMGuide(model))
+    key = jax.random.PRNGKey(0)
+    cavi.run(key, 3, x, progress_bar=True)  # compiles the fit
+    compiled = []
+
+    def listen(event, secs, fun_name=None, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiled.append(fun_name)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        fit = cavi.run(key, 4, x, progress_bar=True)  # new shapes of the losses, none of the state
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert compiled == []
+    assert fit.losses.shape == (4,) and fit.all_losses.shape == (1, 4) and fit.best == 0
 
 
 @pytest.mark.parametrize("num_restarts", [1, 2])
