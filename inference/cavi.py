@@ -29,6 +29,8 @@ import numpy as np
 from numpyro.infer import Trace_ELBO
 from tqdm.auto import tqdm
 
+from navsds.inference import flat_random
+
 log = logging.getLogger(__name__)
 
 
@@ -59,7 +61,7 @@ def _placeholder(shape: jax.ShapeDtypeStruct) -> Any:
 def _first_key(rng_key: jax.Array) -> jax.Array:
     """The key of a run's single restart, ``split(rng_key, 1)[0]``: split inside the compiled program,
     where an eager split would compile a program of its own."""
-    return jax.random.split(rng_key, 1)[0]
+    return flat_random.split(rng_key, 1)[0]
 
 
 class CAVIRunResult(NamedTuple):

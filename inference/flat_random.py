@@ -7,6 +7,13 @@ than for a flat one (measured: ~0.8 s for a [10, 4] uniform draw against ~0.2 s 
 against ~0.2 s for the [300, 4, 91, 4] draws of the Laplace-EM benchmark), at the same run time.
 The threefry counters are the flat index of each element, so a flat draw reshaped is the very draw
 ``jax.random`` makes for the shape (the tests check it value for value).
+
+Small draws (keys split, a few uniforms) are also made at one common size, ``SMALL_DRAW`` values,
+and cut to the size asked for: with JAX's default partitionable threefry the i-th value of a draw
+does not depend on the draw's size, so the prefix is the very draw of the smaller size, and every
+small draw in a program is then one loop that XLA compiles once, where each distinct size was a
+kernel of its own (0.15-0.8 s each on a 2-core host; six of them in the rSLDS fit). With the
+legacy non-partitionable threefry, or another PRNG, draws are made at their own size.
 """
 
 from __future__ import annotations
@@ -17,15 +24,44 @@ import jax
 import jax.numpy as jnp
 from jax.typing import DTypeLike
 
+SMALL_DRAW = 32  # the common size of small draws (see the module docstring)
+
+
+def _draw_size(key: jax.Array, count: int) -> int:
+    """How many values to draw for ``count``: ``SMALL_DRAW`` for a small draw when a prefix of a
+    larger draw is the smaller draw itself (partitionable threefry), else ``count``."""
+    if count > SMALL_DRAW or not jax.config.jax_threefry_partitionable:
+        return count
+    return SMALL_DRAW if str(jax.random.key_impl(key)) == "threefry2x32" else count
+
+
+def split(key: jax.Array, num: int = 2) -> jax.Array:
+    """``jax.random.split(key, num)``, small splits made at the common size."""
+    return jax.random.split(key, _draw_size(key, num))[:num]
+
 
 def normal(key: jax.Array, shape: tuple[int, ...], dtype: DTypeLike = float) -> jax.Array:
     """``jax.random.normal(key, shape, dtype)``, drawn flat."""
-    return jax.random.normal(key, (math.prod(shape),), dtype).reshape(shape)
+    count = math.prod(shape)
+    return jax.random.normal(key, (_draw_size(key, count),), dtype)[:count].reshape(shape)
 
 
 def uniform(key: jax.Array, shape: tuple[int, ...], dtype: DTypeLike = float) -> jax.Array:
     """``jax.random.uniform(key, shape, dtype)`` on [0, 1), drawn flat."""
-    return jax.random.uniform(key, (math.prod(shape),), dtype).reshape(shape)
+    count = math.prod(shape)
+    return jax.random.uniform(key, (_draw_size(key, count),), dtype)[:count].reshape(shape)
+
+
+def choice(key: jax.Array, n: int, shape: tuple[int, ...], p: jax.Array) -> jax.Array:
+    """``jax.random.choice(key, n, shape, replace=True, p=p)``: int indices into ``p`` [n] (weights,
+    normalised or not) of shape ``shape``, by inverting the cumulative weights at a flat uniform
+    draw, as JAX does."""
+    p = jnp.asarray(p)
+    if p.shape != (n,):
+        raise ValueError(f"choice: p must have shape ({n},), got {p.shape}")
+    cumulative = jnp.cumsum(p)
+    r = cumulative[-1] * (1 - uniform(key, tuple(shape), cumulative.dtype))
+    return jnp.searchsorted(cumulative, r).astype(int)
 
 
 def categorical(key: jax.Array, logits: jax.Array, axis: int = -1, shape: tuple[int, ...] | None = None) -> jax.Array:

@@ -9,6 +9,8 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
+from navsds.inference import flat_random
+
 
 @partial(jax.jit, static_argnames=("num_clusters",))
 def kmeans_plus_plus(key: jax.Array, data: jax.Array, num_clusters: int, mask: jax.Array | None = None) -> jax.Array:
@@ -20,8 +22,8 @@ def kmeans_plus_plus(key: jax.Array, data: jax.Array, num_clusters: int, mask: j
     n = data.shape[0]
     trials = 2 + int(math.log(num_clusters))
     w = jnp.ones(n, data.dtype) if mask is None else jnp.asarray(mask, data.dtype)
-    keys = jax.random.split(key, num_clusters)
-    first = jax.random.choice(keys[0], n, p=w / jnp.sum(w))
+    keys = flat_random.split(key, num_clusters)
+    first = flat_random.choice(keys[0], n, (), p=w / jnp.sum(w))
     centres = jnp.zeros((num_clusters, data.shape[1]), data.dtype).at[0].set(data[first])
     nearest = jnp.sum((data - data[first]) ** 2, axis=1)
 
@@ -30,7 +32,7 @@ def kmeans_plus_plus(key: jax.Array, data: jax.Array, num_clusters: int, mask: j
         p = w * nearest
         # all remaining rows coincide with seeds: fall back to uniform so the draw stays defined
         p = jnp.where(jnp.sum(p) > 0, p, w)
-        candidates = jax.random.choice(keys[k], n, (trials,), p=p / jnp.sum(p))
+        candidates = flat_random.choice(keys[k], n, (trials,), p=p / jnp.sum(p))
         dist = jnp.sum((data[None, :, :] - data[candidates][:, None, :]) ** 2, axis=2)  # [trials, N]
         updated = jnp.minimum(nearest[None, :], dist)
         best = jnp.argmin(jnp.sum(w[None, :] * updated, axis=1))

@@ -45,6 +45,7 @@ import numpyro
 import numpyro.distributions as dist
 from jax.scipy.linalg import cho_solve
 
+from navsds.inference import flat_random
 from navsds.inference.hmm import FactoredTransitions, expected_potential, forward_backward, forward_filter
 from navsds.inference.kmeans import kmeans
 from navsds.inference.lbfgs import minimize_lbfgs
@@ -529,7 +530,7 @@ class SLDSGuide:
 
         q(x) first: ``init`` and ``init_from_params`` then need no Laplace step of their own, and the
         step compiles once, in ``update``'s program only (~2 s of XLA compile on the K = 10 benchmark)."""
-        key, k_z = jax.random.split(state.rng_key)
+        key, k_z = flat_random.split(state.rng_key)
         params = state.params
         if not self.model.observed_state:
             mean, cov, cross, logdet, chol = jax.vmap(lambda *a: self._xstep(params, *a))(
@@ -672,7 +673,7 @@ class SLDSGuide:
         valid = _mask(obs, mask)
         u = _clean_inputs(inputs, valid)
         k, d = m.num_states, m.latent_dim
-        key_km, key_state, key_arhmm = jax.random.split(rng_key, 3)
+        key_km, key_state, key_arhmm = flat_random.split(rng_key, 3)
         w = valid.astype(obs.dtype)
         if m.observed_state:
             x0, C, dd, obs_var = obs, jnp.eye(d), jnp.zeros(d), jnp.ones(d)
@@ -692,7 +693,7 @@ class SLDSGuide:
             resid_var = jnp.maximum(jnp.trace(cov_y) - jnp.sum(evals[::-1][:d]), 0.0) / obs.shape[-1]
             obs_var = jnp.full(obs.shape[-1], jnp.maximum(resid_var, 1e-3 * jnp.trace(cov_y) / obs.shape[-1]))
             dd = mu
-        keys = jax.random.split(key_km, self.init_restarts)
+        keys = flat_random.split(key_km, self.init_restarts)
         if self.init_restarts == 1:
             # the same restart without the vmap over one: batching the ARHMM's loops took ~2 s to trace
             state = self._segment(keys[0], key_state, x0, valid, u)
