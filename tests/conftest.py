@@ -32,11 +32,9 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 # and in this process even if a plugin imported jax before this file set the environment
-for _name, (_, _parse) in _COMPILE_SETTINGS.items():
-    jax.config.update(_name.lower(), _parse(os.environ[_name]))
-_DISABLE_MOST_OPTIMIZATIONS = _COMPILE_SETTINGS["JAX_DISABLE_MOST_OPTIMIZATIONS"][1](
-    os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"]
-)
+_COMPILE_OPTIONS = {name.lower(): parse(os.environ[name]) for name, (_, parse) in _COMPILE_SETTINGS.items()}
+for _option, _value in _COMPILE_OPTIONS.items():
+    jax.config.update(_option, _value)
 
 # Inference tests compare closed forms with Monte Carlo and check monotone objectives to float
 # precision; they run in double precision (the library itself works in whatever JAX is set to).
@@ -69,4 +67,4 @@ def fully_optimised():
     their compiling, is the cost (big enumerations, many-sweep fits), which the skipped passes slow."""
     jax.config.update("jax_disable_most_optimizations", False)
     yield
-    jax.config.update("jax_disable_most_optimizations", _DISABLE_MOST_OPTIMIZATIONS)
+    jax.config.update("jax_disable_most_optimizations", _COMPILE_OPTIONS["jax_disable_most_optimizations"])
