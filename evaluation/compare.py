@@ -82,6 +82,7 @@ from numpyro.infer import MCMC, NUTS, SVI, Trace_ELBO, TraceEnum_ELBO
 from numpyro.infer.initialization import init_to_median, init_to_value
 from numpyro.infer.util import log_density
 from numpyro.primitives import _PYRO_STACK, CondIndepStackFrame, Messenger, factor, plate, sample
+from scipy.special import logsumexp
 
 from navsds.inference.cavi import CAVI
 from navsds.inference.guides.gmm import GMMGuide
@@ -943,7 +944,7 @@ def _score(spec: ModelSpec, scorer: _Scorer, fit: dict, cfg: _Config, key: jax.A
     pointwise = scorer.pointwise
     log_q = None
     if "point" in fit:
-        flat = {k: jnp.asarray(v)[None] for k, v in fit["point"].items()}
+        flat = {k: jnp.asarray(np.asarray(v)[None]) for k, v in fit["point"].items()}
         res.scores["neg_elbo_mc"] = -float(scorer.log_joint(flat, args)[0])
         res.scores["neg_elbo_mc_se"] = 0.0
         res.notes.append("point estimate: neg_elbo_mc is -log p(data, θ̂), no entropy term; no k-hat or LOO")
@@ -964,8 +965,8 @@ def _score(spec: ModelSpec, scorer: _Scorer, fit: dict, cfg: _Config, key: jax.A
     res.draws = {k: np.asarray(v) for k, v in flat.items()}
 
     if test is not None:
-        ll_test = pointwise(flat, test)  # [S, M]
-        res.scores["heldout_ll"] = float(jnp.mean(jax.nn.logsumexp(ll_test, 0) - math.log(num)))
+        ll_test = np.asarray(pointwise(flat, test))  # [S, M]
+        res.scores["heldout_ll"] = float(np.mean(logsumexp(ll_test, 0) - math.log(num)))
     if test is not None or spec.task_metric_without_test:
         if "cavi_state" in fit and spec.guide_task_metric is not None:
             res.scores["task_metric"] = float(spec.guide_task_metric(fit["cavi_state"], args, test))
@@ -1012,12 +1013,12 @@ def _score(spec: ModelSpec, scorer: _Scorer, fit: dict, cfg: _Config, key: jax.A
         res.arviz = dt
         return
 
-    log_p = scorer.log_joint(flat, args)
-    lw = np.asarray(log_p - log_q)
+    log_p, log_q = np.asarray(scorer.log_joint(flat, args)), np.asarray(log_q)
+    lw = log_p - log_q
     data = {
         "posterior": {_arviz_name(k): np.asarray(v)[None] for k, v in flat.items()},
         "log_likelihood": {"obs": ll_train[None]},
-        "sample_stats": {"log_weight": lw[None], "log_p": np.asarray(log_p)[None], "log_q": np.asarray(log_q)[None]},
+        "sample_stats": {"log_weight": lw[None], "log_p": log_p[None], "log_q": log_q[None]},
     }
     dt = az.from_dict(data)
     finite = np.isfinite(lw)
@@ -1031,13 +1032,13 @@ def _score(spec: ModelSpec, scorer: _Scorer, fit: dict, cfg: _Config, key: jax.A
     res.scores["psis_khat"] = float("nan") if psis is None else float(psis[1])
     if not np.isfinite(res.scores["psis_khat"]) and np.ptp(lw[finite]) < 1e-6 * max(1.0, np.abs(lw).max()):
         res.notes.append("importance weights constant: q is the exact posterior, k-hat undefined")
-    res.scores["log_evidence_is"] = float(jax.nn.logsumexp(jnp.asarray(lw)) - math.log(lw.size))
+    res.scores["log_evidence_is"] = float(logsumexp(lw) - math.log(lw.size))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         loo = _psis(
             res,
             "elpd_loo",
-            lambda: az.loo_approximate_posterior(dt, log_p=np.asarray(log_p), log_q=np.asarray(log_q), var_name="obs"),
+            lambda: az.loo_approximate_posterior(dt, log_p=log_p, log_q=log_q, var_name="obs"),
         )
     if loo is not None:
         res.scores["elpd_loo"] = float(loo.elpd)

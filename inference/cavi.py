@@ -181,9 +181,15 @@ class CAVI:
     def monte_carlo_loss(
         self, rng_key: jax.Array, state: Any, *args: Any, num_particles: int = 1000, **kwargs: Any
     ) -> jax.Array:
-        """numpyro's Monte-Carlo estimate of the same loss, with the bound guide (a check of ``elbo``)."""
+        """numpyro's Monte-Carlo estimate of the same loss, with the bound guide (a check of ``elbo``).
+        ``args`` and ``kwargs`` are the model's data, arrays (or None), as in :meth:`run`."""
         elbo = Trace_ELBO(num_particles=num_particles, vectorize_particles=True)
-        return elbo.loss(rng_key, {}, self.model, self.guide.bind(state), *args, **kwargs)
+
+        # one compiled program: run eagerly, every operation of the vectorised particles compiles alone
+        def loss(key: jax.Array, state: Any, args: tuple, kwargs: dict) -> jax.Array:
+            return elbo.loss(key, {}, self.model, self.guide.bind(state), *args, **kwargs)
+
+        return jax.jit(loss)(rng_key, state, args, kwargs)
 
     def run(
         self,

@@ -87,7 +87,10 @@ def test_the_average_row_needs_every_scene():
 
 
 def test_the_runner_writes_every_model_and_mode_for_a_scene(eth_ucy, tmp_path):
-    config = ETHUCYConfig.quick(scenes=("hotel",), gmm_sweeps=10, cgmm_steps=60, rslds_iters=3, num_samples=40)
+    # 100 coverage draws per pedestrian-step instead of 500: coverage is only checked to be finite here
+    config = ETHUCYConfig.quick(
+        scenes=("hotel",), gmm_sweeps=10, cgmm_steps=60, rslds_iters=3, num_samples=40, hdr_draws=100
+    )
     rows = run_ethucy(eth_ucy, tmp_path, config, progress=False)
     with open(tmp_path / "ethucy.csv", newline="") as f:
         written = list(csv.DictReader(f))

@@ -26,13 +26,19 @@ from navsds.evaluation.predictors import GMMPredictor
 
 @pytest.fixture(scope="module")
 def scenes():
-    return generate_scenes(8, seed=3)
+    return generate_scenes(8, seed=0)
 
 
 @pytest.fixture(scope="module")
 def quick_run(scenes, tmp_path_factory):
     out = tmp_path_factory.mktemp("table1")
-    config = Table1Config.quick(num_samples=40, rslds_iters=4, cgmm_steps=60, gmm_sweeps=15, summary_iters=5)
+    # The scenes and fit settings of notebook 02's run, so the vehicles' fits are the same programs and
+    # whichever of the two runs second loads them from the run's compilation cache (measured: the
+    # fixture 118 s cold, 87 s after the notebook). 100 coverage draws per agent-step instead of 500:
+    # the tests read coverage as a share in [0, 1], and the draws were a fifth of the fixture's time.
+    config = Table1Config.quick(
+        gmm_sweeps=15, gmm_restarts=1, cgmm_steps=60, rslds_iters=3, num_samples=40, summary_iters=5, hdr_draws=100
+    )
     return run_table1(scenes, out, config, title="test", progress=False), out, config
 
 

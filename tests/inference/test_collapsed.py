@@ -94,7 +94,9 @@ def _rotating_data(seed, num_sequences=12, num_steps=30):
 def _collapsed_elbo(collapsed, state, y, mask, particles=4000):
     loss = Trace_ELBO(num_particles=particles, vectorize_particles=True).loss
     guide = chain_guide(collapsed, state, mask)
-    draws = [-loss(jax.random.PRNGKey(i), {}, collapsed, guide, y, mask) for i in range(2)]
+    # jitted: op-by-op, the 4000 vectorised particles' model and guide compile every primitive
+    negative_loss = jax.jit(lambda key: -loss(key, {}, collapsed, guide, y, mask))
+    draws = [negative_loss(jax.random.PRNGKey(i)) for i in range(2)]
     return float(np.mean(draws)), abs(float(draws[0] - draws[1]))
 
 

@@ -79,7 +79,8 @@ def test_closed_form_elbo_agrees_with_numpyro_monte_carlo(covariance):
     def one(key):
         return -Trace_ELBO().loss(key, {}, model, bound, x)
 
-    samples = np.asarray(jax.vmap(one)(jax.random.split(jax.random.PRNGKey(2), 4000)))
+    # jitted: eager, the vmapped loss compiles every primitive of the model and the guide on its own
+    samples = np.asarray(jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(2), 4000)))
     stderr = samples.std() / np.sqrt(samples.size)
     assert samples.std() > 0.1  # the check has teeth: the estimate is noisy
     assert abs(samples.mean() - closed) < 4 * stderr, (closed, samples.mean(), stderr)
@@ -93,7 +94,6 @@ def test_parameters_are_recovered_up_to_permutation(covariance, method, request)
     data, _ = sample_mixture(2000, covariance=covariance)
     model = GMM(weak_prior(data, 3, covariance), covariance)
     guide = GMMGuide(model, point_estimate=(method == "em"))
-    fit = CAVI(model, guide).run(jax.random.PRNGKey(0), 100, data, progress_bar=False)
     if method == "svi":
         # MAP by gradient descent (the paper's way), started where k-means puts the components
         start = guide.site_values(guide.init(jax.random.PRNGKey(0), data))
@@ -104,6 +104,7 @@ def test_parameters_are_recovered_up_to_permutation(covariance, method, request)
         prec = sites["gmm/precision"]
         cov = jnp.linalg.inv(prec) if covariance == "full" else 1.0 / prec
     else:
+        fit = CAVI(model, guide).run(jax.random.PRNGKey(0), 100, data, progress_bar=False)
         params = guide.mixture_params(fit.state)
         weights, means, cov = jnp.exp(params.log_weights), params.means, params.covariances
     # Tolerances are about 3 standard errors for n = 2000 draws (400 to 1000 per component): the

@@ -81,13 +81,18 @@ def test_bound_guide_scores_the_guides_elbo_in_numpyro():
     elbo = jax.jit(guide.elbo)(state, y)
     bound = guide.bind(state)
     name = guide.model.name
-    for seed in range(3):
-        trace = handlers.trace(handlers.seed(bound, seed)).get_trace(y)
+
+    @jax.jit  # one compile for the three draws; eager, every operation of both programs compiles alone
+    def log_p_minus_log_q(key):
+        trace = handlers.trace(handlers.seed(bound, key)).get_trace(y)
         values = {site: v["value"] for site, v in trace.items() if v["type"] == "sample"}
         log_q = sum(jnp.sum(v["fn"].log_prob(v["value"])) for v in trace.values() if v["type"] == "sample")
         values[f"{name}/z"] = jnp.zeros((y.shape[1], y.shape[0]), int)  # the only state: log p(z) = 0
         log_p, _ = log_density(handlers.substitute(guide.model, data=values), (y,), {}, {})
-        np.testing.assert_allclose(log_p - log_q, elbo, rtol=1e-10)
+        return log_p - log_q
+
+    for seed in range(3):
+        np.testing.assert_allclose(log_p_minus_log_q(jax.random.PRNGKey(seed)), elbo, rtol=1e-10)
 
 
 def fit_k4(dtype) -> tuple[dict, object, np.ndarray]:
@@ -420,13 +425,11 @@ def test_recovers_the_input_weights_of_an_input_driven_rslds(observed):
     truth, x, u, z = _input_driven_case()
     emissions = None if observed else GaussianEmissions(kind="identity", noise_var=0.01)
     y = x if observed else x + 0.1 * jax.random.normal(jax.random.PRNGKey(5), x.shape)
-    fits = {}
-    for m in (1, 0):
-        model = SLDS(2, 2, transitions=Transitions("recurrent", input_dim=m), emissions=emissions)
-        kwargs = {"inputs": u} if m else {}
-        fits[m] = CAVI(model, SLDSGuide(model, init_restarts=2)).run(
-            jax.random.PRNGKey(1), 20, y, progress_bar=False, **kwargs
-        )
+    # the fit told nothing of the inputs sees them all zero: W u_t = 0, so it is the input-free rSLDS
+    # (up to the constant normaliser of W's prior, 2 nats), and it reuses the first fit's compiled program
+    model = SLDS(2, 2, transitions=Transitions("recurrent", input_dim=1), emissions=emissions)
+    cavi = CAVI(model, SLDSGuide(model, init_restarts=2))
+    fits = {m: cavi.run(jax.random.PRNGKey(1), 20, y, progress_bar=False, inputs=u * m) for m in (1, 0)}
     fit = fits[1]
     p = jax.tree_util.tree_map(np.asarray, fit.state.params)
     z_hat = np.asarray(jnp.argmax(fit.state.marginals, -1))

@@ -142,7 +142,8 @@ def test_the_model_density_is_the_conditional_mixture_and_ignores_masked_rows():
     expected = jnp.sum(mixture_log_likelihood(model.params(weights, features[:24]), x[:24]))
     log_joint = model_log_joint(model, weights, features, x, mask)
     np.testing.assert_allclose(float(log_joint), float(expected) + normal_log_prior(weights, 0.7), rtol=1e-12)
-    grads = jax.grad(lambda w: model_log_joint(model, w, features, x, mask))(weights)
+    # jitted: an eager gradient of the enumerated model compiles each of its operations on its own
+    grads = jax.jit(jax.grad(lambda w: model_log_joint(model, w, features, x, mask)))(weights)
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grads))
     assert float(jnp.max(jnp.abs(grads.logits))) > 0
 

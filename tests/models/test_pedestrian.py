@@ -51,7 +51,9 @@ def ego_log_density(model, inputs):
 
 def enumerated_log_joint(model, inputs, exists=None):
     elbo = TraceEnum_ELBO(max_plate_nesting=0)
-    return -float(elbo.loss(jax.random.PRNGKey(0), {}, lambda i: model(i, exists=exists), lambda i: None, inputs))
+    # jitted: eager, funsor's contraction compiles each of its many small operations on its own
+    loss = jax.jit(lambda i: elbo.loss(jax.random.PRNGKey(0), {}, lambda j: model(j, exists=exists), lambda j: None, i))
+    return -float(loss(inputs))
 
 
 @pytest.mark.parametrize("flag", [[0, 0, 0], [0, 1, 1]])
