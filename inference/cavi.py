@@ -49,6 +49,9 @@ class CAVIGuide(Protocol):
 
 # A guide may also offer ``check_input(*args, **kwargs)``: host-side validation (NaN, shapes, sizes)
 # that CAVI.run calls before compiling, so bad input fails with a clear error instead of a NaN.
+# And ``start_and_sweep(state, first, rng_key, *args, **kwargs) -> (state, loss)``: one sweep of
+# ``state`` or, when ``first`` (a traced bool), of ``init(rng_key, ...)``, with the loss after it;
+# CAVI.run's compiled step then calls it instead of ``init`` in a ``lax.cond`` followed by the sweep.
 
 
 def _placeholder(shape: jax.ShapeDtypeStruct) -> Any:
@@ -91,10 +94,11 @@ class CAVI:
         # Compiled once per CAVI object (and per input shape), not per run: the data travel as
         # arguments rather than being closed over, so repeated runs reuse the compilation.
         # A run compiles one program, the initialisation and the sweeps together
-        # (:meth:`_start_and_sweep`, :meth:`_init_and_scan`): XLA compiles a kernel that appears
-        # twice in one program once, but never shares kernels across programs, and an
+        # (:meth:`_start_and_sweep`, :meth:`_init_and_scan`, both the same step): XLA compiles some
+        # kernels that appear twice in one program once, never across programs, and an
         # initialisation shares many kernels with the sweep (on the rSLDS benchmark one program held
-        # ~25 % fewer distinct kernels than init, sweep and ELBO compiled apart).
+        # ~25 % fewer distinct kernels than init, sweep and ELBO compiled apart). A whole computation
+        # called twice is still compiled twice; a guide's ``start_and_sweep`` can call it once.
         self._step_many = jax.jit(jax.vmap(self._start_and_sweep, in_axes=(0, None, 0, None, None)))
         self._scan_many = jax.jit(self._scan, static_argnames=("num_steps",))
         self._init_scan_many = jax.jit(self._init_and_scan_many, static_argnames=("num_steps",))
@@ -120,7 +124,11 @@ class CAVI:
         self, state: Any, first: jax.Array, key: jax.Array, args: tuple, kwargs: dict
     ) -> tuple[Any, jax.Array]:
         """One sweep of ``state`` or, when ``first``, of the initial state from ``key``: the
-        initialisation is compiled into the sweep's program and runs at the first call only."""
+        initialisation is compiled into the sweep's program and runs at the first call only. A guide
+        that offers ``start_and_sweep`` does both itself (e.g. sharing code between the two)."""
+        start_and_sweep = getattr(self.guide, "start_and_sweep", None)
+        if start_and_sweep is not None:
+            return start_and_sweep(state, first, key, *args, **kwargs)
         state = jax.lax.cond(first, lambda: self._init_single(key, args, kwargs), lambda: state)
         return self._sweep(state, args, kwargs)
 
@@ -151,8 +159,14 @@ class CAVI:
         return jax.lax.scan(lambda s, _: self._sweep(s, args, kwargs), state, None, length=num_steps)
 
     def _init_and_scan(self, key: jax.Array, args: tuple, kwargs: dict, num_steps: int) -> tuple[Any, jax.Array]:
-        """The initialisation from ``key``, then :meth:`_scan_one`, in one program."""
-        return self._scan_one(self._init_single(key, args, kwargs), args, kwargs, num_steps)
+        """The initialisation from ``key``, then ``num_steps`` sweeps, in one program: a scan of
+        :meth:`_start_and_sweep` (the stepped run's own step, which initialises at the first sweep),
+        so that the initialisation and the sweep appear in the program once each."""
+        shapes = jax.eval_shape(self._init_single, key, args, kwargs)
+        placeholder = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+        return jax.lax.scan(
+            lambda s, i: self._start_and_sweep(s, i == 0, key, args, kwargs), placeholder, jnp.arange(num_steps)
+        )
 
     def _init_and_scan_many(self, keys: jax.Array, args: tuple, kwargs: dict, num_steps: int) -> tuple[Any, jax.Array]:
         """:meth:`_init_and_scan` of every restart key: ([R] final states, [R, num_steps] losses)."""

@@ -11,7 +11,7 @@ by the forward algorithm (:func:`~navsds.inference.guides.slds.observed_log_like
 observed-state model (the ARHMM) there is no x site and the factor is log p(x | θ).
 
 :func:`chain_guide` is the structured guide the SLDS calls for: a Delta at point parameters (MAP of
-θ, numpyro's ``AutoDelta``) and, over the whole path x, a Gaussian Markov chain per sequence
+θ, numpyro's ``AutoDelta`` written out) and, over the whole path x, a Gaussian Markov chain per sequence
 (:class:`~navsds.inference.guides.slds.GaussianChain`: mean [B, T, D] and a block-bidiagonal factor of
 its precision, so the chain's correlations between neighbouring steps are kept). Started from an
 :class:`~navsds.inference.guides.slds.SLDSGuide` state (its initialisation, or a Laplace-EM fit),
@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -36,8 +37,6 @@ import numpyro.distributions as dist
 import optax
 from numpyro import handlers
 from numpyro.infer import SVI, Trace_ELBO
-from numpyro.infer.autoguide import AutoDelta
-from numpyro.infer.initialization import init_to_value
 from numpyro.infer.svi import SVIRunResult
 
 from navsds.inference.guides.slds import _LOG_2PI, GaussianChain, SLDSState, _mask, observed_log_likelihood
@@ -135,17 +134,45 @@ def _untriangular(blocks: jax.Array) -> jax.Array:
     return jnp.tril(blocks, -1) + (diag + jnp.log(-jnp.expm1(-diag)))[..., None] * jnp.eye(d, dtype=blocks.dtype)
 
 
+def _parameter_sites(model: CollapsedSLDS, values: Mapping[str, jax.Array]) -> dict[str, tuple[Any, int]]:
+    """{site: (support, event_dim)} of the model's parameter sites, read off an abstract run of its
+    prior (``jax.eval_shape``: nothing is computed, so nothing compiles)."""
+    sites: dict[str, tuple[Any, int]] = {}
+
+    def record() -> None:
+        prior = handlers.trace(handlers.substitute(handlers.seed(model._prior, 0), data=dict(values))).get_trace()
+        for name, site in prior.items():
+            if site["type"] == "sample" and not site["is_observed"]:
+                sites[name] = (site["fn"].support, site["fn"].event_dim)
+
+    jax.eval_shape(record)
+    for name, (support, _) in sites.items():
+        if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(support)):
+            raise ValueError(f"chain_guide: the support of {name!r} depends on the data; it needs a fixed one")
+    return sites
+
+
 def chain_guide(model: CollapsedSLDS, state: SLDSState, mask: jax.Array | None = None):
     """The structured guide of ``model`` (module docstring), started at ``state`` (an
     :class:`~navsds.inference.guides.slds.SLDSGuide` state of the same data: its point parameters and,
     for the latent model, its q(x)). ``mask`` [B, T]: the data's valid steps (the guide pins the
-    padded ones to the N(0, I) ghost). Returns a callable with the model's signature."""
+    padded ones to the N(0, I) ghost). Returns a callable with the model's signature.
+
+    The point parameters are numpyro's ``AutoDelta`` written out (the same ``<site>_auto_loc``
+    parameters, constrained to each site's support): the guide keeps no state of its own, so SVI's
+    set-up can be compiled (:func:`fit_collapsed_svi`), where an autoguide sets itself up by running
+    the model eagerly."""
     m = model.slds
-    delta = AutoDelta(
-        handlers.block(model, hide=[model.x_site]), init_loc_fn=init_to_value(values=m.site_values(state.params))
-    )
+    start = m.site_values(state.params)
+    sites = _parameter_sites(model, start)
+
+    def point_parameters() -> None:
+        for name, (support, event_dim) in sites.items():
+            loc = numpyro.param(f"{name}_auto_loc", start[name], constraint=support, event_dim=event_dim)
+            numpyro.sample(name, dist.Delta(loc, event_dim=event_dim))
+
     if m.observed_state:
-        return delta
+        return lambda obs=None, mask=None, inputs=None: point_parameters()
     valid = _mask(state.x_mean, mask)
     eye = jnp.eye(m.latent_dim, dtype=state.x_mean.dtype)
     # a block connects steps t and t+1: it must vanish when either is padding, so ghosts stay independent
@@ -153,7 +180,7 @@ def chain_guide(model: CollapsedSLDS, state: SLDSState, mask: jax.Array | None =
     pad = ~valid[..., None, None]
 
     def guide(obs=None, mask=None, inputs=None):
-        delta(obs, mask, inputs)
+        point_parameters()
         mean = numpyro.param(f"{model.x_site}_loc", state.x_mean)
         raw = numpyro.param(f"{model.x_site}_chol_diag", _untriangular(state.x_chol.diag))
         lower = numpyro.param(f"{model.x_site}_chol_lower", state.x_chol.lower)
@@ -192,7 +219,10 @@ def fit_collapsed_svi(
         optimizer = optax.adam(optax.exponential_decay(0.02, num_steps, 0.025))
     elbo = Trace_ELBO(num_particles=num_particles, vectorize_particles=True)
     svi = SVI(model, chain_guide(model, state, mask), optimizer, elbo)
-    result = svi.run(rng_key, num_steps, obs, mask, inputs, progress_bar=progress_bar)
+    # one compiled program: run eagerly (as svi.run does), the set-up's one pass through the model and
+    # the guide compiles every operation on its own (~17 s of a 25 s set-up on 2 CPU cores)
+    start = jax.jit(svi.init)(rng_key, obs, mask, inputs)
+    result = svi.run(rng_key, num_steps, obs, mask, inputs, progress_bar=progress_bar, init_state=start)
     return result, svi
 
 

@@ -117,6 +117,14 @@ def _outer(a: jax.Array, b: jax.Array) -> jax.Array:
     return a[..., :, None] * b[..., None, :]
 
 
+def _branch(pred, true_fn, false_fn, operand):
+    """``true_fn(operand)`` or ``false_fn(operand)``: chosen here for a Python bool, at run time
+    (``lax.cond``, both branches compiled) for a traced one."""
+    if isinstance(pred, bool):
+        return true_fn(operand) if pred else false_fn(operand)
+    return jax.lax.cond(pred, true_fn, false_fn, operand)
+
+
 # --- expected potentials under q(x) ---------------------------------------------------------------
 
 
@@ -300,17 +308,11 @@ class SLDSGuide:
 
     # --- M-step -------------------------------------------------------------------------------
 
-    def _m_step(
-        self, state: SLDSState, y: jax.Array, valid: jax.Array, xs: jax.Array, u: jax.Array | None = None
-    ) -> SLDSParams:
-        """MAP parameters given q(z), q(x) and the draws ``xs`` [B, S, T, D] (for the recurrence;
-        inputs ``u`` [B, T, M] or None)."""
-        new = self._dynamics_m_step(state)
-        if self.model.emissions is not None:
-            mean, exx = state.x_mean, state.x_cov + _outer(state.x_mean, state.x_mean)
-            C, dd, obs_var = self._emission_m_step(exx, mean, y, valid.astype(y.dtype), state.params)
-            new = new._replace(C=C, d=dd, obs_var=obs_var)
-        return self._transition_m_step(new, state.pairwise, xs, u)
+    def _with_emission_m_step(self, new: SLDSParams, state: SLDSState, y: jax.Array, valid: jax.Array) -> SLDSParams:
+        """``new`` with the MAP emissions given the moments of q(x) (``state.params`` the current ones)."""
+        mean, exx = state.x_mean, state.x_cov + _outer(state.x_mean, state.x_mean)
+        C, dd, obs_var = self._emission_m_step(exx, mean, y, valid.astype(y.dtype), state.params)
+        return new._replace(C=C, d=dd, obs_var=obs_var)
 
     # jitted, like _zstep_batch and _transition_m_step: traced once for init's ARHMM and update
     @partial(jax.jit, static_argnums=0)
@@ -517,19 +519,41 @@ class SLDSGuide:
         input-driven transitions). q(z) and the M-step's recurrence terms share one set of draws
         of the new q(x): one Monte Carlo objective ascended by both steps."""
         valid = _mask(obs, mask)
-        u = _clean_inputs(inputs, valid)
-        state, xs = self._e_step(state, obs, valid, u)
+        return self._em_iteration(state, obs, valid, _clean_inputs(inputs, valid), e_step=True, laplace=True)
+
+    def _em_iteration(
+        self,
+        state: SLDSState,
+        obs: jax.Array,
+        valid: jax.Array,
+        u: jax.Array | None,
+        e_step: bool | jax.Array,
+        laplace: bool | jax.Array,
+    ) -> SLDSState:
+        """One EM iteration. With ``laplace``, a Laplace-EM sweep: q(x), q(z), then the parameters.
+        Without, an iteration of the initialisation's ARHMM on the states that q(x) is a point mass on:
+        q(z) (unless not ``e_step``), then the dynamics and transitions.
+
+        ``e_step`` and ``laplace`` are Python bools or traced bool scalars; traced, both branches are
+        in the program and chosen at run time. :meth:`start_and_sweep` calls this once for both kinds
+        of iteration, so the q(z) step and the M-step that they share appear in its program once."""
+        state, xs = _branch(laplace, lambda s: self._laplace_step(s, obs, valid, u), self._point_mass_draws, state)
+        state = _branch(e_step, lambda s: self._z_step(s, xs, valid, u), lambda s: s, state)
         if self.fixed_params:
             return state
-        return state._replace(params=self._m_step(state, obs, valid, xs, u))
+        new = self._dynamics_m_step(state)
+        if self.model.emissions is not None:
+            new = _branch(laplace, lambda p: self._with_emission_m_step(p, state, obs, valid), lambda p: p, new)
+        return state._replace(params=self._transition_m_step(new, state.pairwise, xs, u))
 
-    def _e_step(
+    def _laplace_step(
         self, state: SLDSState, obs: jax.Array, valid: jax.Array, u: jax.Array | None
     ) -> tuple[SLDSState, jax.Array]:
-        """q(x) then q(z) at the state's parameters; also the draws of q(x) [B, S, T, D] that q(z) used.
+        """q(x) by the Laplace step at the state's parameters and q(z), and the draws of the new q(x)
+        [B, S, T, D] for q(z) and the M-step (the state's key moves on).
 
-        q(x) first: ``init`` and ``init_from_params`` then need no Laplace step of their own, and the
-        step compiles once, in ``update``'s program only (~2 s of XLA compile on the K = 10 benchmark)."""
+        q(x) comes first: ``init`` and ``init_from_params`` then need no Laplace step of their own, and
+        the step compiles once, in ``update``'s program only (~2 s of XLA compile on the K = 10 benchmark)."""
         key, k_z = flat_random.split(state.rng_key)
         params = state.params
         if not self.model.observed_state:
@@ -537,9 +561,54 @@ class SLDSGuide:
                 state.x_mean, obs, state.marginals, state.pairwise, valid, u
             )
             state = state._replace(x_mean=mean, x_cov=cov, x_cross=cross, x_logdet=logdet, x_chol=chol)
-        xs = self._draws(k_z, state, valid)
-        marg, pair, ent = self._zstep_batch(params, state.x_mean, state.x_cov, state.x_cross, xs, valid, u)
-        return state._replace(marginals=marg, pairwise=pair, z_entropy=ent, rng_key=key), xs
+        return state._replace(rng_key=key), self._draws(k_z, state, valid)
+
+    def _point_mass_draws(self, state: SLDSState) -> tuple[SLDSState, jax.Array]:
+        """The state and its "draws" when q(x) is a point mass on ``x_mean`` (the ARHMM of the
+        initialisation): S copies of the states, in the shape of :meth:`_laplace_step`'s draws."""
+        b_, t_, d = state.x_mean.shape
+        return state, jnp.broadcast_to(state.x_mean[:, None], (b_, self._num_draws, t_, d))
+
+    def _z_step(self, state: SLDSState, xs: jax.Array, valid: jax.Array, u: jax.Array | None) -> SLDSState:
+        """q(z) at the state's parameters and q(x), with the draws ``xs`` [B, S, T, D]."""
+        marg, pair, ent = self._zstep_batch(state.params, state.x_mean, state.x_cov, state.x_cross, xs, valid, u)
+        return state._replace(marginals=marg, pairwise=pair, z_entropy=ent)
+
+    def start_and_sweep(
+        self,
+        state: SLDSState,
+        first: bool | jax.Array,
+        rng_key: jax.Array,
+        obs: jax.Array,
+        mask: jax.Array | None = None,
+        inputs: jax.Array | None = None,
+    ) -> tuple[SLDSState, jax.Array]:
+        """:class:`~navsds.inference.cavi.CAVI`'s step: ``update`` of ``state`` or, when ``first``, of
+        ``init(rng_key, ...)``, and the loss (-ELBO) after it.
+
+        The same state and loss as that sequence of calls (to rounding), but one loop runs the
+        initialisation's ARHMM iterations (first call only) and the sweep, so the q(z) step and the
+        M-step that both use appear in the program once. XLA does not merge the two copies: on the
+        K = 10 benchmark they were 62 of the program's 475 kernels for q(z) alone, and one copy takes
+        about a tenth off the program's compile (CPU time, interleaved pairs). The loop covers one
+        segmentation restart; with ``init_restarts`` > 1 (vmapped ARHMMs) or ``fixed_params`` this is
+        ``init`` then ``update``."""
+        if self.init_restarts > 1 or self.fixed_params:
+            state = jax.lax.cond(first, lambda: self.init(rng_key, obs, mask, inputs), lambda: state)
+            state = self.update(state, obs, mask, inputs)
+            return state, -self.elbo(state, obs, mask, inputs)
+        valid = _mask(obs, mask)
+        u = _clean_inputs(inputs, valid)
+        arhmm_iters = self.init_arhmm_iters + 1  # iterations 0 .. arhmm_iters - 1; the sweep is the last
+        state = jax.lax.cond(first, lambda: self._start(rng_key, obs, valid, u), lambda: state)
+
+        def iteration(i, s):
+            if self._noise_read_from_arhmm:
+                s = jax.lax.cond(first & (i == arhmm_iters), lambda s: self._arhmm_noise(s, valid), lambda s: s, s)
+            return self._em_iteration(s, obs, valid, u, e_step=i > 0, laplace=i >= arhmm_iters)
+
+        state = jax.lax.fori_loop(jnp.where(first, 0, arhmm_iters), arhmm_iters + 1, iteration, state)
+        return state, -self.elbo(state, obs, mask, inputs)
 
     def _emission_belief(
         self, params: SLDSParams, x0: jax.Array, valid: jax.Array
@@ -672,8 +741,36 @@ class SLDSGuide:
         m = self.model
         valid = _mask(obs, mask)
         u = _clean_inputs(inputs, valid)
-        k, d = m.num_states, m.latent_dim
-        key_km, key_state, key_arhmm = flat_random.split(rng_key, 3)
+        if self.init_restarts == 1:
+            state = self._arhmm(self._start(rng_key, obs, valid, u), obs, valid, u)
+        else:
+            key_km, key_sweeps, x0, emissions = self._pca_start(rng_key, obs, valid)
+            # the same segmentation, vmapped over its k-means seeds
+            states = jax.vmap(
+                lambda kk: self._arhmm(self._segmentation_start(kk, key_sweeps, x0, emissions, valid), obs, valid, u)
+            )(flat_random.split(key_km, self.init_restarts))
+            # exact for the observed-state variant (no Monte Carlo): the ARHMM's log joint of the PCA states
+            arhmm = SLDSGuide(SLDS(m.num_states, m.latent_dim, transitions=m.transitions, dynamics=m.dynamics,
+                                   emissions=None))
+            scores = jax.vmap(lambda s: arhmm.elbo(s, x0, valid, u))(states)
+            best = jnp.argmax(jnp.where(jnp.isfinite(scores), scores, -jnp.inf))
+            state = jax.tree_util.tree_map(lambda a: a[best], states)
+        if self._noise_read_from_arhmm:
+            state = self._arhmm_noise(state, valid)
+        if m.observed_state:
+            return state
+        mean, cov, cross, logdet, chol = self._emission_belief(state.params, state.x_mean, valid)
+        return state._replace(x_mean=mean, x_cov=cov, x_cross=cross, x_logdet=logdet, x_chol=chol)
+
+    def _pca_start(
+        self, rng_key: jax.Array, obs: jax.Array, valid: jax.Array
+    ) -> tuple[jax.Array, jax.Array, jax.Array, tuple[jax.Array, jax.Array, jax.Array]]:
+        """The keys of the k-means seeds and of the sweeps, the PCA states x0 [B, T, D] (the data for
+        the observed-state variant, zero at padded steps) and the emissions (C [N, D], d [N], noise
+        variances [N]) they imply."""
+        m = self.model
+        d = m.latent_dim
+        key_km, _, key_sweeps = flat_random.split(rng_key, 3)
         w = valid.astype(obs.dtype)
         if m.observed_state:
             x0, C, dd, obs_var = obs, jnp.eye(d), jnp.zeros(d), jnp.ones(d)
@@ -693,37 +790,25 @@ class SLDSGuide:
             resid_var = jnp.maximum(jnp.trace(cov_y) - jnp.sum(evals[::-1][:d]), 0.0) / obs.shape[-1]
             obs_var = jnp.full(obs.shape[-1], jnp.maximum(resid_var, 1e-3 * jnp.trace(cov_y) / obs.shape[-1]))
             dd = mu
-        keys = flat_random.split(key_km, self.init_restarts)
-        if self.init_restarts == 1:
-            # the same restart without the vmap over one: batching the ARHMM's loops took ~2 s to trace
-            state = self._segment(keys[0], key_state, x0, valid, u)
-        else:
-            states = jax.vmap(lambda kk: self._segment(kk, key_state, x0, valid, u))(keys)
-            # exact for the observed-state variant (no Monte Carlo): the ARHMM's log joint of the PCA states
-            arhmm = SLDSGuide(SLDS(k, d, transitions=m.transitions, dynamics=m.dynamics, emissions=None))
-            scores = jax.vmap(lambda s: arhmm.elbo(s, x0, valid, u))(states)
-            best = jnp.argmax(jnp.where(jnp.isfinite(scores), scores, -jnp.inf))
-            state = jax.tree_util.tree_map(lambda a: a[best], states)
-        if not m.observed_state and m.emissions.kind != "identity":
-            obs_var = jnp.maximum(obs_var, _noise_from_residual_lag(state.params, state.marginals, x0, valid, C))
-        params = state.params._replace(C=C, d=dd, obs_var=obs_var)
-        state = state._replace(params=params, rng_key=key_arhmm)
-        if m.observed_state:
-            return state
-        mean, cov, cross, logdet, chol = self._emission_belief(params, x0, valid)
-        return state._replace(x_mean=mean, x_cov=cov, x_cross=cross, x_logdet=logdet, x_chol=chol)
+        return key_km, key_sweeps, x0, (C, dd, obs_var)
 
-    def _segment(
+    def _start(self, rng_key: jax.Array, obs: jax.Array, valid: jax.Array, u: jax.Array | None) -> SLDSState:
+        """The state the initialisation's ARHMM starts from (one segmentation restart)."""
+        key_km, key_sweeps, x0, emissions = self._pca_start(rng_key, obs, valid)
+        return self._segmentation_start(flat_random.split(key_km, 1)[0], key_sweeps, x0, emissions, valid)
+
+    def _segmentation_start(
         self,
         key_km: jax.Array,
-        key_state: jax.Array,
+        key_sweeps: jax.Array,
         x0: jax.Array,
+        emissions: tuple[jax.Array, jax.Array, jax.Array],
         valid: jax.Array,
-        u: jax.Array | None = None,
     ) -> SLDSState:
-        """One segmentation restart on the PCA states ``x0`` [B, T, D]: k-means on (x_t, x_t - x_{t-1})
-        (segments of similar affine dynamics), a hard-segmentation M-step, then ``init_arhmm_iters``
-        exact ARHMM EM sweeps. Returns the ARHMM's state (q(x) = the PCA states)."""
+        """The ARHMM's start on the PCA states ``x0`` [B, T, D]: q(z) a k-means segmentation of
+        (x_t, x_t - x_{t-1}) (segments of similar affine dynamics), q(x) a point mass on x0. The first
+        ARHMM iteration is then the hard segmentation's M-step. ``emissions`` (C, d, noise variances)
+        and the sweeps' key ``key_sweeps`` are already the state's: the ARHMM reads neither."""
         k, d = self.model.num_states, self.model.latent_dim
         w = valid.astype(x0.dtype)
         vel = jnp.concatenate([jnp.zeros_like(x0[:, :1]), x0[:, 1:] - x0[:, :-1]], axis=1)
@@ -734,7 +819,7 @@ class SLDSGuide:
         marg = jax.nn.one_hot(labels.reshape(valid.shape), k, dtype=x0.dtype) * w[..., None]
         pair = marg[:, :-1, :, None] * marg[:, 1:, None, :]
         b_, t_ = valid.shape
-        zeros_cov = jnp.zeros((b_, t_, d, d), x0.dtype)
+        C, dd, obs_var = emissions
         p0 = SLDSParams(
             log_init=jnp.full(k, -jnp.log(k)),
             trans_logits=jnp.zeros((k, k)),
@@ -745,33 +830,41 @@ class SLDSGuide:
             A=jnp.broadcast_to(jnp.eye(d), (k, d, d)),
             b=jnp.zeros((k, d)),
             Q=jnp.broadcast_to(jnp.eye(d), (k, d, d)),
-            C=jnp.eye(d),
-            d=jnp.zeros(d),
-            obs_var=jnp.ones(d),
+            C=C,
+            d=dd,
+            obs_var=obs_var,
             W=jnp.zeros((k, self.model.transitions.input_dim)) if self.model.transitions.input_dim else None,
         )
-        # The ARHMM's EM steps are the sweep's own q(z) and parameter steps at a q(x) that is a point
-        # mass on the PCA states, in the sweep's shapes: the draws are S copies of the states, and the
-        # zero covariances are hidden from XLA's constant folding. In a program that also sweeps (as
-        # CAVI.run compiles one) they are then the same kernels, which XLA compiles once.
-        xs = jnp.broadcast_to(x0[:, None], (b_, self._num_draws, t_, d))
-        zeros_cov = jax.lax.optimization_barrier(zeros_cov)
-        eye_chol = BlockCholesky(zeros_cov + jnp.eye(d), zeros_cov[:, 1:])
-        state = SLDSState(
-            p0, x0, zeros_cov, zeros_cov[:, 1:], jnp.zeros(b_), eye_chol, marg, pair, jnp.zeros(b_), key_state
+        # The ARHMM's EM steps are the sweep's own q(z) and parameter steps (:meth:`_em_iteration`) at a
+        # q(x) that is a point mass on the PCA states, in the sweep's shapes; the zero covariances are
+        # hidden from XLA's constant folding, so that the kernels are the sweep's.
+        zeros_cov = jax.lax.optimization_barrier(jnp.zeros((b_, t_, d, d), x0.dtype))
+        eye_chol = BlockCholesky(zeros_cov + jnp.eye(d, dtype=x0.dtype), zeros_cov[:, 1:])
+        zeros_b = jnp.zeros(b_, x0.dtype)
+        return SLDSState(p0, x0, zeros_cov, zeros_cov[:, 1:], zeros_b, eye_chol, marg, pair, zeros_b, key_sweeps)
+
+    def _arhmm(self, state: SLDSState, obs: jax.Array, valid: jax.Array, u: jax.Array | None) -> SLDSState:
+        """``init_arhmm_iters`` exact EM iterations of the ARHMM from :meth:`_segmentation_start`:
+        the M-step, then (E, M) ``init_arhmm_iters`` times, as one loop of (E unless first, M), so the
+        M-step with its L-BFGS is compiled once, not twice (~1 s of compile)."""
+        return jax.lax.fori_loop(
+            0,
+            self.init_arhmm_iters + 1,
+            lambda i, s: self._em_iteration(s, obs, valid, u, e_step=i > 0, laplace=False),
+            state,
         )
 
-        def e_step(s):
-            marg, pair, ent = self._zstep_batch(s.params, x0, s.x_cov, s.x_cross, xs, valid, u)
-            return s._replace(marginals=marg, pairwise=pair, z_entropy=ent)
+    @property
+    def _noise_read_from_arhmm(self) -> bool:
+        """Whether the emission noise is read from the ARHMM's residuals (:func:`_noise_from_residual_lag`):
+        for latent states seen through PCA, not for observed states or identity emissions."""
+        return not self.model.observed_state and self.model.emissions.kind != "identity"
 
-        # M, then (E, M) init_arhmm_iters times, as one loop of (E unless first, M): the M-step with
-        # its L-BFGS is compiled once, not twice (~1 s of compile)
-        def sweep(i, s):
-            s = jax.lax.cond(i > 0, e_step, lambda s: s, s)
-            return s._replace(params=self._transition_m_step(self._dynamics_m_step(s), s.pairwise, xs, u))
-
-        return jax.lax.fori_loop(0, self.init_arhmm_iters + 1, sweep, state)
+    def _arhmm_noise(self, state: SLDSState, valid: jax.Array) -> SLDSState:
+        """The state with the emission noise raised to the moment estimate from the fitted ARHMM."""
+        p = state.params
+        obs_var = jnp.maximum(p.obs_var, _noise_from_residual_lag(p, state.marginals, state.x_mean, valid, p.C))
+        return state._replace(params=p._replace(obs_var=obs_var))
 
     # --- checks and the numpyro guide --------------------------------------------------------
 

@@ -467,3 +467,29 @@ def test_init_ends_with_a_proper_belief_that_the_first_sweep_improves():
     swept = jax.jit(dataclasses.replace(guide, fixed_params=True).update)(state, y, mask)
     after = float(elbo(swept, y, mask))
     assert np.isfinite(first) and after > first + 1.0, (first, after)
+
+
+def test_cavis_step_runs_the_initialisation_and_the_sweep_as_init_then_update():
+    # CAVI's compiled step (start_and_sweep) runs the initialisation's ARHMM iterations and the first
+    # sweep in one loop, so that they share their q(z) and M-step code: it must give the state and
+    # the loss of init, update and elbo called in turn, at the first sweep and at the next
+    rng = np.random.default_rng(5)
+    y = jnp.asarray(np.cumsum(rng.normal(size=(6, 30, 3)), axis=1))
+    mask = jnp.arange(30)[None] < jnp.array([30, 30, 25, 30, 20, 30])[:, None]
+    guide = SLDSGuide(SLDS(2, 2, 3, transitions=Transitions("recurrent")), init_arhmm_iters=5)
+    key = jax.random.PRNGKey(0)
+
+    @jax.jit
+    def in_turn(key):
+        first = guide.update(guide.init(key, y, mask), y, mask)
+        second = guide.update(first, y, mask)
+        return (first, -guide.elbo(first, y, mask)), (second, -guide.elbo(second, y, mask))
+
+    step = jax.jit(guide.start_and_sweep)
+    shapes = jax.eval_shape(guide.init, key, y, mask)
+    first = step(jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shapes), True, key, y, mask)
+    second = step(first[0], False, key, y, mask)
+    for (state, loss), (want_state, want_loss) in zip((first, second), in_turn(key), strict=True):
+        jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-10), state, want_state)
+        np.testing.assert_allclose(loss, want_loss, rtol=1e-9)
+    assert float(second[1]) < float(first[1])  # and the sweeps are the fit's: the loss falls
