@@ -89,8 +89,6 @@ def test_closed_form_elbo_agrees_with_numpyro_monte_carlo(covariance):
 @pytest.mark.parametrize("covariance", ["full", "diag"])
 @pytest.mark.parametrize("method", ["cavi", "em", "svi"])
 def test_parameters_are_recovered_up_to_permutation(covariance, method, request):
-    if method == "svi":  # 3000 gradient steps: the running, not the compiling, is the cost
-        request.getfixturevalue("fully_optimised")
     data, _ = sample_mixture(2000, covariance=covariance)
     model = GMM(weak_prior(data, 3, covariance), covariance)
     guide = GMMGuide(model, point_estimate=(method == "em"))
@@ -98,7 +96,12 @@ def test_parameters_are_recovered_up_to_permutation(covariance, method, request)
         # MAP by gradient descent (the paper's way), started where k-means puts the components
         start = guide.site_values(guide.init(jax.random.PRNGKey(0), data))
         svi = enumerated_svi(model, auto_guide(model, "delta", ["gmm/component"], start), max_plate_nesting=1)
-        result = svi.run(jax.random.PRNGKey(1), 3000, data, progress_bar=False)
+        # the set-up runs eagerly, op by op, whose many small compiles full optimisation makes dearer;
+        # the 3000 gradient steps are one program whose running is the cost (measured, full case:
+        # 21.4 + 5.3 s fully optimised, 15.0 + 12.7 s not)
+        state = svi.init(jax.random.PRNGKey(1), data)
+        request.getfixturevalue("fully_optimised")
+        result = svi.run(jax.random.PRNGKey(1), 3000, data, progress_bar=False, init_state=state)
         sites = svi.guide.median(result.params)
         weights, means = sites["gmm/weights"], sites["gmm/mean"]
         prec = sites["gmm/precision"]
