@@ -600,7 +600,7 @@ class SLDSGuide:
         valid = _mask(obs, mask)
         u = _clean_inputs(inputs, valid)
         arhmm_iters = self.init_arhmm_iters + 1  # iterations 0 .. arhmm_iters - 1; the sweep is the last
-        state = jax.lax.cond(first, lambda: self._start(rng_key, obs, valid, u), lambda: state)
+        state = jax.lax.cond(first, lambda: self._start(rng_key, obs, valid), lambda: state)
 
         def iteration(i, s):
             if self._noise_read_from_arhmm:
@@ -742,7 +742,7 @@ class SLDSGuide:
         valid = _mask(obs, mask)
         u = _clean_inputs(inputs, valid)
         if self.init_restarts == 1:
-            state = self._arhmm(self._start(rng_key, obs, valid, u), obs, valid, u)
+            state = self._arhmm(self._start(rng_key, obs, valid), obs, valid, u)
         else:
             key_km, key_sweeps, x0, emissions = self._pca_start(rng_key, obs, valid)
             # the same segmentation, vmapped over its k-means seeds
@@ -792,8 +792,9 @@ class SLDSGuide:
             dd = mu
         return key_km, key_sweeps, x0, (C, dd, obs_var)
 
-    def _start(self, rng_key: jax.Array, obs: jax.Array, valid: jax.Array, u: jax.Array | None) -> SLDSState:
-        """The state the initialisation's ARHMM starts from (one segmentation restart)."""
+    def _start(self, rng_key: jax.Array, obs: jax.Array, valid: jax.Array) -> SLDSState:
+        """The state the initialisation's ARHMM starts from (one segmentation restart, seeded as the
+        first of ``init``'s restart seeds)."""
         key_km, key_sweeps, x0, emissions = self._pca_start(rng_key, obs, valid)
         return self._segmentation_start(flat_random.split(key_km, 1)[0], key_sweeps, x0, emissions, valid)
 
