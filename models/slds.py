@@ -680,9 +680,13 @@ def transition_curvature(
 def spd_inverse(a: jax.Array) -> jax.Array:
     """[..., D, D] inverse of symmetric positive-definite ``a`` from its Cholesky factor: a fraction
     of the compiled kernels of ``jnp.linalg.inv``'s pivoted LU (the log prior, which inverted five
-    times, compiled in 0.45 s instead of 1.3 s)."""
+    times, compiled in 0.45 s instead of 1.3 s). Symmetrised: the solve's rounding leaves the two
+    triangles apart by an ulp or so, which in float32 put a fitted precision matrix outside numpyro's
+    ``positive_definite`` support (its ``isclose`` symmetry check), so the log prior, and with it the
+    ELBO, came out -inf."""
     eye = jnp.broadcast_to(jnp.eye(a.shape[-1], dtype=a.dtype), a.shape)
-    return cho_solve((jnp.linalg.cholesky(a), True), eye)
+    inv = cho_solve((jnp.linalg.cholesky(a), True), eye)
+    return 0.5 * (inv + jnp.swapaxes(inv, -1, -2))
 
 
 def _whitening(cov: jax.Array) -> tuple[jax.Array, jax.Array]:

@@ -19,6 +19,7 @@ from navsds.models.slds import (
     dynamics_log_lik,
     leading_row_normaliser,
     mean_transition_factors,
+    spd_inverse,
     transition_curvature,
     transition_log_lik,
     transition_log_probs,
@@ -241,6 +242,30 @@ def test_recurrent_normaliser_is_exact_for_wide_logits():
     x = 3.0 * jax.random.normal(jax.random.PRNGKey(0), (20, 2))
     want = _reference_log_probs(p, "recurrent", x)
     np.testing.assert_allclose(transition_log_probs(p, "recurrent", x), want, atol=1e-9)
+
+
+def test_log_prior_is_finite_at_a_float32_fit_whose_inverted_covariance_rounds_asymmetric():
+    """A dynamics covariance from a float32 Laplace-EM fit of the shared K = 10 benchmark (seed 2),
+    whose triangular-solve inverse differed between its triangles by 5e-7: numpyro's
+    ``positive_definite`` check (``isclose``) then refused the precision site and the fit's final ELBO
+    was -inf. The inverse is exactly symmetric, and the log prior at that covariance is finite and
+    equals its value at the float64 covariance to float32 precision."""
+    q = np.array(
+        [
+            [0.01865513, 0.00027405, 0.00166016, -0.00082837],
+            [0.00027405, 0.02230151, 0.0067659, 0.00113398],
+            [0.00166016, 0.0067659, 0.03712791, 0.00180384],
+            [-0.00082837, 0.00113398, 0.00180384, 0.02353593],
+        ]
+    )
+    inv = spd_inverse(jnp.asarray(q, jnp.float32))
+    np.testing.assert_array_equal(inv, inv.T)
+    model = SLDS(1, 4)
+    p64 = prior_params(model, 0)._replace(Q=jnp.asarray(q)[None])
+    p32 = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), p64)
+    lp32 = model.log_prior(p32)
+    assert np.isfinite(lp32)
+    np.testing.assert_allclose(lp32, model.log_prior(p64), rtol=1e-5)
 
 
 def test_observed_state_padding_is_exact():
