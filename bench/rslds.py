@@ -11,6 +11,10 @@ everything from the call to the last sweep.
 ssm's end-to-end figure is its initialisation plus its 25 iterations (``96.3 + 303.5`` s for K=10
 recurrent: the README's fit column is the iterations alone, 25 x 11.89 s plus ~6 s), the same span as
 ``fit_s``; ``fit_speedup_vs_reference`` keeps the stricter comparison against the iterations alone.
+``--runs N`` repeats the fit in N fresh processes (each compiles cold, as a user's first fit does) and
+prints one line with the median of each time, the fastest (``*_min_s``: this shared host's speed
+moves a fit by 2x and more within minutes, and the minimum is the steadier estimate of the cost
+itself, the convention of the other benchmarks), speedups from both, and every run's figures.
 Held-out ELBO: 10 E-step sweeps (q(x), q(z)) at the fitted parameters on ``y_test``, then the
 guide's ELBO (exact Gaussian terms, ``num_samples``-draw Monte Carlo softmax normaliser), per step.
 """
@@ -21,6 +25,8 @@ import argparse
 import collections
 import dataclasses
 import json
+import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -78,6 +84,50 @@ def recovery(data, state) -> dict:
     }
 
 
+TIMES = ("compile_s", "trace_s", "init_s", "navsds_s", "fit_s")
+
+
+def fresh_runs(argv: list[str], runs: int, ref: tuple | None) -> dict:
+    """The fit of ``argv`` (this script's arguments, less ``--runs``) in ``runs`` fresh processes: the
+    first run's line with the median of every time in ``TIMES``, the fastest as ``*_min_s``, the
+    speedups from both (``ref``: ssm's figures, as in ``SSM``), and each run's times and load average
+    under ``runs``."""
+    lines = []
+    for i in range(runs):
+        out = subprocess.run([sys.executable, __file__, *argv], capture_output=True, text=True, check=True)
+        lines.append(json.loads(out.stdout.strip().splitlines()[-1]))
+        print(f"run {i + 1}/{runs}: fit {lines[-1]['fit_s']} s", file=sys.stderr, flush=True)
+    timing = lambda k: k in (*TIMES, "load_avg") or "speedup" in k  # noqa: E731
+    fits = {json.dumps({k: v for k, v in line.items() if not timing(k)}, sort_keys=True) for line in lines}
+    if len(fits) != 1:  # the same seed must give the same fit in every process
+        raise RuntimeError(f"the {runs} runs fitted different results: {sorted(fits)}")
+    row = dict(lines[0])
+    for name in TIMES:
+        values = [line[name] for line in lines]
+        row[name] = round(float(np.median(values)), 4)
+        row[name.replace("_s", "_min_s")] = min(values)
+    if ref:
+        row["speedup_vs_reference"] = round(ref[0] / row["navsds_s"], 1)
+        row["speedup_vs_reference_best"] = round(ref[0] / row["navsds_min_s"], 1)
+        row["end_to_end_speedup_vs_reference"] = round((ref[1] + ref[2]) / row["fit_s"], 1)
+        row["end_to_end_speedup_vs_reference_best"] = round((ref[1] + ref[2]) / row["fit_min_s"], 1)
+        row["fit_speedup_vs_reference"] = round(ref[2] / row["fit_s"], 1)
+    row["runs"] = [{k: line[k] for k in (*TIMES, "load_avg")} for line in lines]
+    return row
+
+
+def _without_runs(argv: list[str]) -> list[str]:
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--runs":
+            skip = True
+        elif not a.startswith("--runs="):
+            out.append(a)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--data", required=True, type=Path)
@@ -96,7 +146,11 @@ def main() -> None:
         help="JAX's persistent compilation cache in this folder: a second run loads the compiled programs "
         "(compile_s then is tracing plus loading; the first run's compile_s is the cold figure)",
     )
+    ap.add_argument("--runs", type=int, default=1, help="fits in fresh processes (median and fastest quoted)")
     args = ap.parse_args()
+    if args.runs > 1:
+        print(json.dumps(fresh_runs(_without_runs(sys.argv[1:]), args.runs, SSM.get(args.data.stem))))
+        return
     if args.compilation_cache is not None:
         jax.config.update("jax_compilation_cache_dir", str(args.compilation_cache))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
@@ -180,6 +234,7 @@ def main() -> None:
         "baseline_elbo_per_step": ref[3] if ref else None,
         "baseline_heldout_elbo_per_step": ref[4] if ref else None,
         "recovery": recovery(data, state),
+        "load_avg": round(os.getloadavg()[0], 1),
     }
     print(json.dumps(out))
 
