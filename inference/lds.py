@@ -118,22 +118,26 @@ def block_covariances(chol: BlockCholesky) -> tuple[jax.Array, jax.Array]:
         (cov [T, D, D] with Cov(x_t), cross [T-1, D, D] with Cov(x_{t+1}, x_t)).
 
     From L^T Sigma = L^{-1} (upper times full equals lower triangular), row by row from the end:
-    Sigma_{t+1,t} = -Sigma_{t+1,t+1} L_{t+1,t} L_t^{-1} and
-    Sigma_{t,t} = L_t^{-T} (L_t^{-1} - L_{t+1,t}^T Sigma_{t+1,t}).
+    Sigma_{t+1,t} = -Sigma_{t+1,t+1} G_t and Sigma_{t,t} = P_t - G_t^T Sigma_{t+1,t}, with
+    G_t = L_{t+1,t} L_t^{-1} and P_t = (L_t L_t^T)^{-1}. G and P do not depend on the recursion, so they
+    are formed for every step at once, outside the scan, which is left two D x D products per step
+    (300 chains of 91 steps, D = 4, float32: 3.2 ms against 3.6 ms with the inverse of L_t and four
+    products inside the scan, medians of interleaved calls). P_t + G_t^T Sigma_{t+1} G_t is a sum of
+    positive semi-definite terms, as the covariance must be.
     """
-    l_inv_last = lower_inverse(chol.diag[-1])
-    cov_last = matmul(l_inv_last.T, l_inv_last)
+    l_inv = lower_inverse(chol.diag)
+    p = matmul(jnp.swapaxes(l_inv, -1, -2), l_inv)  # [T, D, D]
+    g = matmul(chol.lower, l_inv[:-1])  # [T-1, D, D]
 
     def step(cov_next, inputs):
-        l_t, off = inputs
-        l_inv = lower_inverse(l_t)
-        cross = -matmul(matmul(cov_next, off), l_inv)  # Cov(x_{t+1}, x_t)
-        cov = matmul(l_inv.T, l_inv - matmul(off.T, cross))
+        p_t, g_t = inputs
+        cross = -matmul(cov_next, g_t)  # Cov(x_{t+1}, x_t)
+        cov = p_t - matmul(g_t.T, cross)
         cov = 0.5 * (cov + cov.T)
         return cov, (cov, cross)
 
-    _, (covs, crosses) = jax.lax.scan(step, cov_last, (chol.diag[:-1], chol.lower), reverse=True)
-    return jnp.concatenate([covs, cov_last[None]], axis=0), crosses
+    _, (covs, crosses) = jax.lax.scan(step, p[-1], (p[:-1], g), reverse=True)
+    return jnp.concatenate([covs, p[-1][None]], axis=0), crosses
 
 
 # --- Kalman filter and RTS smoother ---------------------------------------------------------------
