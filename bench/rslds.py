@@ -94,7 +94,9 @@ def fresh_runs(argv: list[str], runs: int, ref: tuple | None) -> dict:
     under ``runs``."""
     lines = []
     for i in range(runs):
-        out = subprocess.run([sys.executable, __file__, *argv], capture_output=True, text=True, check=True)
+        out = subprocess.run([sys.executable, __file__, *argv], capture_output=True, text=True)
+        if out.returncode != 0:
+            raise RuntimeError(f"run {i + 1}/{runs} failed (exit {out.returncode}):\n{out.stderr[-3000:]}")
         lines.append(json.loads(out.stdout.strip().splitlines()[-1]))
         print(f"run {i + 1}/{runs}: fit {lines[-1]['fit_s']} s", file=sys.stderr, flush=True)
     timing = lambda k: k in (*TIMES, "load_avg") or "speedup" in k  # noqa: E731
