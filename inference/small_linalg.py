@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jax.scipy.linalg import solve_triangular
+from jax.scipy.linalg import cho_solve, solve_triangular
 
 #: Largest D written out element by element.
 MAX_UNROLLED = 8
@@ -110,6 +110,17 @@ def lower_inverse(factor: jax.Array) -> jax.Array:
     return lower_solve(factor, jnp.broadcast_to(eye, factor.shape))
 
 
+def cholesky_inverse(factor: jax.Array) -> jax.Array:
+    """[..., D, D] ``(L L^T)^-1`` from its lower Cholesky factor ``factor`` = L (any D: the library
+    solve), exactly symmetric. The solve's rounding leaves the two triangles apart by an ulp or so,
+    which in float32 put a fitted precision matrix outside numpyro's ``positive_definite`` support
+    (its ``isclose`` symmetry check), and a log density at it came out -inf; the average of the
+    inverse and its transpose is symmetric to the last bit."""
+    eye = jnp.broadcast_to(jnp.eye(factor.shape[-1], dtype=factor.dtype), factor.shape)
+    inv = cho_solve((factor, True), eye)
+    return 0.5 * (inv + jnp.swapaxes(inv, -1, -2))
+
+
 def vector_lower_solve(factor: jax.Array, b: jax.Array) -> jax.Array:
     """``factor^-1 b`` for ``b`` [..., D] (one right-hand side per batch element)."""
     return lower_solve(factor, b[..., None])[..., 0]
@@ -123,6 +134,7 @@ def vector_lower_transpose_solve(factor: jax.Array, b: jax.Array) -> jax.Array:
 __all__ = [
     "MAX_UNROLLED",
     "cholesky",
+    "cholesky_inverse",
     "lower_inverse",
     "lower_solve",
     "lower_transpose_solve",

@@ -48,12 +48,12 @@ import jax.numpy as jnp
 import numpy as np
 import numpyro
 import numpyro.distributions as dist
-from jax.scipy.linalg import cho_solve, solve_triangular
+from jax.scipy.linalg import solve_triangular
 from jax.scipy.special import logsumexp
 from numpyro import handlers
 from numpyro.contrib.control_flow import scan
 
-from navsds.inference import flat_random
+from navsds.inference import flat_random, small_linalg
 
 TransitionKind = Literal["stationary", "recurrent", "recurrent_only"]
 EmissionKind = Literal["general", "identity", "orthogonal"]
@@ -680,13 +680,10 @@ def transition_curvature(
 def spd_inverse(a: jax.Array) -> jax.Array:
     """[..., D, D] inverse of symmetric positive-definite ``a`` from its Cholesky factor: a fraction
     of the compiled kernels of ``jnp.linalg.inv``'s pivoted LU (the log prior, which inverted five
-    times, compiled in 0.45 s instead of 1.3 s). Symmetrised: the solve's rounding leaves the two
-    triangles apart by an ulp or so, which in float32 put a fitted precision matrix outside numpyro's
-    ``positive_definite`` support (its ``isclose`` symmetry check), so the log prior, and with it the
-    ELBO, came out -inf."""
-    eye = jnp.broadcast_to(jnp.eye(a.shape[-1], dtype=a.dtype), a.shape)
-    inv = cho_solve((jnp.linalg.cholesky(a), True), eye)
-    return 0.5 * (inv + jnp.swapaxes(inv, -1, -2))
+    times, compiled in 0.45 s instead of 1.3 s), exactly symmetric
+    (:func:`~navsds.inference.small_linalg.cholesky_inverse`: in float32 an asymmetric one had put a
+    fitted precision outside its site's support, and the log prior at -inf)."""
+    return small_linalg.cholesky_inverse(jnp.linalg.cholesky(a))
 
 
 def _whitening(cov: jax.Array) -> tuple[jax.Array, jax.Array]:

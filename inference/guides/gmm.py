@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpyro
 import numpyro.distributions as dist
-from jax.scipy.linalg import cho_solve, solve_triangular
+from jax.scipy.linalg import solve_triangular
 from jax.scipy.special import digamma, gammaln, multigammaln, xlogy
 from numpyro import handlers
 
@@ -337,8 +337,7 @@ class GMMGuide:
         means, mode precisions for MAP-EM or E[Λ] for VB) — e.g. to start an SVI autoguide there."""
         params = self.mixture_params(state)
         if self.full:
-            eye = jnp.eye(params.means.shape[1], dtype=params.means.dtype)
-            precision = jax.vmap(lambda f: cho_solve((f, True), eye))(params.scale_tril)
+            precision = small_linalg.cholesky_inverse(params.scale_tril)
         else:
             precision = 1.0 / params.covariances
         name = self.model.name

@@ -50,3 +50,17 @@ def test_not_positive_definite_gives_nan_not_an_error():
     chol = sl.cholesky(a)
     assert np.isnan(chol[0, 1, 1]) and np.isnan(jnp.linalg.cholesky(a[0])).any()
     np.testing.assert_allclose(chol[1], np.linalg.cholesky(np.asarray(a[1])))
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_cholesky_inverse_is_the_inverse_and_exactly_symmetric(dtype):
+    """A batch of SPD matrices, float32 and float64: (L L^T)^-1 agrees with numpy's inverse and its
+    triangles are equal to the last bit (a solve alone leaves them an ulp apart, which numpyro's
+    positive-definite support check refuses in float32)."""
+    rng = np.random.default_rng(3)
+    m = rng.normal(size=(50, 4, 4))
+    a = m @ np.swapaxes(m, 1, 2) * 0.01 + 0.02 * np.eye(4)
+    inv = sl.cholesky_inverse(jnp.linalg.cholesky(jnp.asarray(a, dtype)))
+    assert inv.dtype == dtype
+    np.testing.assert_array_equal(inv, jnp.swapaxes(inv, -1, -2))
+    np.testing.assert_allclose(inv, np.linalg.inv(a), rtol=2e-3 if dtype == jnp.float32 else 1e-9)
