@@ -71,7 +71,6 @@ import numpy as np
 from navsds.evaluation.compare import ModelSpec, register_model
 from navsds.evaluation.experiments.table1 import Table1Config, split_agents
 from navsds.evaluation.predictors import TrajectorySet, kinematic_state
-from navsds.inference import flat_random
 from navsds.inference.collapsed import CollapsedSLDS
 from navsds.inference.guides.slds import SLDSGuide
 from navsds.inference.hmm import forward_filter
@@ -86,6 +85,7 @@ from navsds.models.slds import (
     sample_step,
     transition_log_probs,
 )
+from navsds.numerics import flat_random
 
 log = logging.getLogger(__name__)
 

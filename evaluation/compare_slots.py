@@ -75,6 +75,7 @@ from navsds.inference.slot_filter import SlotBelief, SlotFilter
 from navsds.models.association import PDA, PedestrianSlots, SlotPrior
 from navsds.models.scene import SceneInputs, SceneModel, StepInputs
 from navsds.models.visibility import points_hidden
+from navsds.numerics.constants import is_possible
 
 #: The comparison's default scene model: the 2 closest objects, one slot per occlusion region (M = L = 2).
 DEFAULT_NUM_OBJECTS = 2
@@ -210,7 +211,7 @@ def slots_spec(
     guide.check_input(inputs, prior)
     m, l_slots, k = model.num_slots, model.num_obs_slots, model.pedestrians.num_components
     states, discrete = _site_names(model)
-    valid = np.asarray(prior.logit_exists) > -1e29  # padding slots (no region) never exist: not scored
+    valid = np.asarray(is_possible(prior.logit_exists))  # padding slots (no region) never exist: not scored
     if occupied is not None:
         occupied = np.asarray(occupied, bool)
         if occupied.shape != (m,):

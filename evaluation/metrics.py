@@ -33,8 +33,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navsds.inference import flat_random
 from navsds.models.predictive import TrajectoryMixture, mixture_log_prob
+from navsds.numerics import flat_random
 
 #: Largest allowed ``|Σ_k w_k - 1|`` (float32 sums of 10 weights stay well inside it).
 WEIGHT_TOLERANCE = 1e-4

@@ -24,7 +24,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from navsds.evaluation.predictive import summarise_samples
-from navsds.inference import flat_random
 from navsds.inference.cavi import CAVI
 from navsds.inference.forecast import predict as slds_predict
 from navsds.inference.guides.conditional_gmm import fit_svi
@@ -34,6 +33,7 @@ from navsds.models.conditional import ConditionalGMM, FeatureScaling, standardis
 from navsds.models.mixtures import GMM, MixtureParams, empirical_prior, flatten_future, step_mixture
 from navsds.models.predictive import TrajectoryMixture, mixture_mode
 from navsds.models.slds import SLDS, GaussianEmissions, Transitions
+from navsds.numerics import flat_random
 
 
 class TrajectorySet(NamedTuple):

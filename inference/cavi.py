@@ -29,7 +29,7 @@ import numpy as np
 from numpyro.infer import Trace_ELBO
 from tqdm.auto import tqdm
 
-from navsds.inference import flat_random
+from navsds.numerics import flat_random
 
 log = logging.getLogger(__name__)
 

@@ -39,9 +39,10 @@ from numpyro import handlers
 from numpyro.infer import SVI, Trace_ELBO
 from numpyro.infer.svi import SVIRunResult
 
-from navsds.inference.guides.slds import _LOG_2PI, GaussianChain, SLDSState, _mask, observed_log_likelihood
+from navsds.inference.guides.slds import GaussianChain, SLDSState, _mask, observed_log_likelihood
 from navsds.inference.lds import BlockCholesky
 from navsds.models.slds import SLDS, SLDSParams, check_input_shape, emission_log_lik
+from navsds.numerics.constants import LOG_2PI
 
 
 def _log_likelihood_impl(slds: SLDS, params, obs, mask, inputs, x):
@@ -51,7 +52,7 @@ def _log_likelihood_impl(slds: SLDS, params, obs, mask, inputs, x):
     w = valid.astype(x.dtype)
     lik = observed_log_likelihood(slds, params, x, valid, inputs)
     emit = jnp.sum(w * jax.vmap(lambda xb, yb: emission_log_lik(params, xb, yb))(x, obs), axis=1)
-    ghost = -0.5 * jnp.sum((1.0 - w)[..., None] * (x**2 + _LOG_2PI), axis=(1, 2))
+    ghost = -0.5 * jnp.sum((1.0 - w)[..., None] * (x**2 + LOG_2PI), axis=(1, 2))
     return lik + emit + ghost
 
 

@@ -50,7 +50,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navsds.inference import flat_random
 from navsds.inference.guides.slds import SLDSGuide
 from navsds.inference.hmm import forward_filter
 from navsds.models.slds import (
@@ -62,6 +61,7 @@ from navsds.models.slds import (
     sample_step,
     transition_log_probs,
 )
+from navsds.numerics import flat_random
 
 
 class ContextPosterior(NamedTuple):

@@ -9,7 +9,7 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from navsds.inference import flat_random
+from navsds.numerics import flat_random
 
 
 @partial(jax.jit, static_argnames=("num_clusters",))

@@ -17,8 +17,9 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import cho_solve
 
-from navsds.inference import flat_random
-from navsds.inference.small_linalg import (
+from navsds.numerics import flat_random
+from navsds.numerics.constants import LOG_2PI
+from navsds.numerics.small_linalg import (
     cholesky,
     lower_inverse,
     lower_solve,
@@ -27,8 +28,6 @@ from navsds.inference.small_linalg import (
     vector_lower_solve,
     vector_lower_transpose_solve,
 )
-
-_LOG_2PI = jnp.log(2.0 * jnp.pi)
 
 
 class BlockCholesky(NamedTuple):
@@ -106,7 +105,7 @@ def block_sample(rng_key: jax.Array, chol: BlockCholesky, mean: jax.Array, num_s
 def batch_sample(rng_key: jax.Array, chol: BlockCholesky, mean: jax.Array, num_samples: int) -> jax.Array:
     """[B, S, T, D] draws from B independent chains N(mean_b, J_b^{-1}): ``mean`` [B, T, D], ``chol``
     with a leading [B]. One noise draw for the whole batch (not one vmapped over per-sequence keys),
-    for the compile time :mod:`navsds.inference.flat_random` explains."""
+    for the compile time :mod:`navsds.numerics.flat_random` explains."""
     eps = flat_random.normal(rng_key, (mean.shape[0], num_samples, *mean.shape[1:]), mean.dtype)
     return mean[:, None] + jax.vmap(lambda c, e: jax.vmap(lambda ee: _backward_sub(c, ee))(e))(chol, eps)
 
@@ -195,7 +194,7 @@ def kalman_smoother(chain: LinearGaussianChain, y: jax.Array, mask: jax.Array | 
         ll = -0.5 * (
             resid @ cho_solve((s_chol, True), resid)
             + 2.0 * jnp.sum(jnp.log(jnp.diag(s_chol)))
-            + y_t.shape[0] * _LOG_2PI
+            + y_t.shape[0] * LOG_2PI
         )
         new_mean = mean + gain @ resid
         new_cov = cov - gain @ s @ gain.T

@@ -29,6 +29,7 @@ from navsds.inference.guides.slots import SlotsQState, initial_state, solve, ste
 from navsds.models.association import SlotPrior
 from navsds.models.scene import SceneInputs, SceneModel, StepInputs
 from navsds.models.visibility import Polygons
+from navsds.numerics.constants import is_possible
 
 
 class SlotBelief(NamedTuple):
@@ -117,7 +118,7 @@ class SlotFilter:
             sol.iterations,
             mean,
             cov,
-            prior.logit_exists > -1e29,
+            is_possible(prior.logit_exists),
         )
         return SlotPrior(sol.state.logit_exists, mean, cov), terms.polygons, out, sol.state
 

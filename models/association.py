@@ -52,9 +52,9 @@ Putting the pieces together, one step's joint density is
 and summing c out gives the product of mixtures above. With one pedestrian slot (M = 1) c is
 certain and the model emits no association site.
 
-The pure functions here (:func:`gauss_hermite`, :func:`gaussian_sum`, :func:`polygon_slot_gaussians`,
-:func:`points_in_boxes`, :func:`box_halfplanes` / :func:`pad_halfplanes` — the boxes in the half-plane
-form of :func:`~navsds.models.visibility.polygon_halfplanes`, tested by
+The pure functions here (:func:`gaussian_sum` on :func:`~navsds.numerics.quadrature.gauss_hermite`,
+:func:`polygon_slot_gaussians`, :func:`points_in_boxes`, :func:`box_halfplanes` / :func:`pad_halfplanes` —
+the boxes in the half-plane form of :func:`~navsds.models.visibility.polygon_halfplanes`, tested by
 :func:`~navsds.models.visibility.points_inside_halfplanes` — :meth:`PDA.slot_log_likelihood`) are shared by the
 NumPyro model, the CAVI guide (:mod:`navsds.inference.guides.slots`) and the filter
 (:mod:`navsds.inference.slot_filter`). The NumPyro model emits the exact model above; the CAVI
@@ -82,12 +82,9 @@ import numpyro
 import numpyro.distributions as dist
 
 from navsds.models.visibility import OcclusionPolygons, Polygons, points_hidden
-
-#: Log weight standing in for log 0 (finite: logsumexp and validation stay clean, exp() of it is 0).
-IMPOSSIBLE = -1e30
-
-_LOG_2PI = float(np.log(2.0 * np.pi))
-
+from navsds.numerics.constants import IMPOSSIBLE
+from navsds.numerics.quadrature import gauss_hermite
+from navsds.numerics.small_linalg import chol2
 
 # --------------------------------------------------------------------------------------------------
 # Dynamics
@@ -266,33 +263,6 @@ def polygon_slot_gaussians(
     k = polygons.vertices.shape[0]
     valid = jnp.repeat(polygons.valid, slots_per_region)
     return means.reshape(k * slots_per_region, 2), covs.reshape(k * slots_per_region, 2, 2), valid
-
-
-def chol2(a: jax.Array) -> jax.Array:
-    """[..., 2, 2] lower Cholesky factor of symmetric positive-definite ``a`` [..., 2, 2], closed form
-    (XLA's batched LAPACK calls cost far more than these few flops for tiny matrices on CPU)."""
-    l11 = jnp.sqrt(a[..., 0, 0])
-    l21 = a[..., 1, 0] / l11
-    l22 = jnp.sqrt(jnp.maximum(a[..., 1, 1] - l21**2, 0.0))
-    zero = jnp.zeros_like(l11)
-    return jnp.stack([jnp.stack([l11, zero], -1), jnp.stack([l21, l22], -1)], -2)
-
-
-def inv2(a: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(inverse [..., 2, 2], determinant [...]) of ``a`` [..., 2, 2], closed form."""
-    det = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
-    adj = jnp.stack([jnp.stack([a[..., 1, 1], -a[..., 0, 1]], -1), jnp.stack([-a[..., 1, 0], a[..., 0, 0]], -1)], -2)
-    return adj / det[..., None, None], det
-
-
-def gauss_hermite(points_per_axis: int) -> tuple[np.ndarray, np.ndarray]:
-    """Tensor Gauss-Hermite rule of a 2-D standard normal: nodes [n^2, 2], log weights [n^2]
-    (normalised; exact for polynomials up to degree 2n - 1 in each coordinate)."""
-    x, w = np.polynomial.hermite_e.hermegauss(points_per_axis)
-    w = w / w.sum()
-    gx, gy = np.meshgrid(x, x, indexing="ij")
-    wx, wy = np.meshgrid(w, w, indexing="ij")
-    return np.stack([gx.ravel(), gy.ravel()], -1), np.log((wx * wy).ravel())
 
 
 def gaussian_sum(

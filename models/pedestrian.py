@@ -38,9 +38,7 @@ from numpyro.contrib.funsor import markov
 from navsds.datasets.types import Scene
 from navsds.models.sensor import Sensor, sensor_inputs
 from navsds.models.visibility import BoxOccluders, OcclusionPolygons
-
-#: Log mass standing in for log 0 (finite, so sums and validation stay clean; exp() of it is 0).
-IMPOSSIBLE = -1e30
+from navsds.numerics.constants import IMPOSSIBLE
 
 
 @dataclass(frozen=True)

@@ -39,7 +39,7 @@ def mixture_mode(mixture: TrajectoryMixture, iterations: int = 30) -> jax.Array:
     stationary points of the density), ``iterations`` steps, then the highest density among the end
     points and the starting means, so the answer is never less likely than the best component mean.
     A single Gaussian's mode is its mean. Closed-form 2 x 2 inverses: batches of tiny matrices."""
-    from navsds.models.association import inv2
+    from navsds.numerics.small_linalg import inv2
 
     w, mu, cov = mixture.weights, mixture.means, mixture.covariances
     prec, det = inv2(cov)  # [..., H, K, 2, 2], [..., H, K]

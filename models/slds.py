@@ -53,12 +53,12 @@ from jax.scipy.special import logsumexp
 from numpyro import handlers
 from numpyro.contrib.control_flow import scan
 
-from navsds.inference import flat_random, small_linalg
+from navsds.numerics import flat_random, small_linalg
+from navsds.numerics.constants import LOG_2PI
 
 TransitionKind = Literal["stationary", "recurrent", "recurrent_only"]
 EmissionKind = Literal["general", "identity", "orthogonal"]
 
-_LOG_2PI = float(np.log(2.0 * np.pi))
 
 
 class SLDSParams(NamedTuple):
@@ -681,7 +681,7 @@ def spd_inverse(a: jax.Array) -> jax.Array:
     """[..., D, D] inverse of symmetric positive-definite ``a`` from its Cholesky factor: a fraction
     of the compiled kernels of ``jnp.linalg.inv``'s pivoted LU (the log prior, which inverted five
     times, compiled in 0.45 s instead of 1.3 s), exactly symmetric
-    (:func:`~navsds.inference.small_linalg.cholesky_inverse`: in float32 an asymmetric one had put a
+    (:func:`~navsds.numerics.small_linalg.cholesky_inverse`: in float32 an asymmetric one had put a
     fitted precision outside its site's support, and the log prior at -inf)."""
     return small_linalg.cholesky_inverse(jnp.linalg.cholesky(a))
 
@@ -703,21 +703,21 @@ def dynamics_log_lik(params: SLDSParams, x: jax.Array) -> jax.Array:
     d = x.shape[-1]
     w0, logdet0 = _whitening(params.init_cov)
     white0 = jnp.einsum("kij,kj->ki", w0, x[0] - params.init_mean)
-    first = -0.5 * (d * _LOG_2PI + logdet0 + jnp.sum(white0**2, axis=-1))  # [K]
+    first = -0.5 * (d * LOG_2PI + logdet0 + jnp.sum(white0**2, axis=-1))  # [K]
     w, logdet = _whitening(params.Q)
     white = (
         jnp.einsum("kij,tj->tki", w, x[1:])
         - jnp.einsum("kij,tj->tki", w @ params.A, x[:-1])
         - jnp.einsum("kij,kj->ki", w, params.b)
     )  # [T-1, K, D]
-    rest = -0.5 * (d * _LOG_2PI + logdet + jnp.sum(white**2, axis=-1))
+    rest = -0.5 * (d * LOG_2PI + logdet + jnp.sum(white**2, axis=-1))
     return jnp.concatenate([first[None], rest], axis=0)
 
 
 def emission_log_lik(params: SLDSParams, x: jax.Array, y: jax.Array) -> jax.Array:
     """[T] log N(y_t | C x_t + d, diag(obs_var)) for x [T, D], y [T, N]."""
     resid = y - x @ params.C.T - params.d
-    return -0.5 * jnp.sum(_LOG_2PI + jnp.log(params.obs_var) + resid**2 / params.obs_var, axis=-1)
+    return -0.5 * jnp.sum(LOG_2PI + jnp.log(params.obs_var) + resid**2 / params.obs_var, axis=-1)
 
 
 def check_sequences(obs: jax.Array, mask: jax.Array | None, dim: int, name: str, min_length: int = 1) -> None:

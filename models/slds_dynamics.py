@@ -9,7 +9,7 @@ coordinates; one step of :meth:`SLDSDynamics.predict`:
 1. world -> model frame, ``u = W (s - o)`` with ``W = diag(scale)^-1 blockdiag(Rot(-heading), Rot(-heading))``
    and ``o = (origin, 0, 0)``: the belief becomes ``N(mu, P)`` in scaled model units;
 2. the next mode's probabilities ``pi(u)`` (below), a softmax of a linear function of ``u``, are
-   integrated over ``u ~ N(mu, P)`` by a 2-D Gauss-Hermite rule (:func:`~navsds.models.association.gauss_hermite`)
+   integrated over ``u ~ N(mu, P)`` by a 2-D Gauss-Hermite rule (:func:`~navsds.numerics.quadrature.gauss_hermite`)
    on the directions the logits vary along, conditioning ``u`` on them: nodes ``u_j`` with weights
    ``omega_j`` and a shared residual covariance ``P_res = P - G G^T`` (``G G^T`` the part of ``P``
    along those directions, so the nodes' mixture has exactly mean ``mu`` and covariance ``P``);
@@ -62,8 +62,9 @@ import jax.numpy as jnp
 import numpy as np
 import numpyro.distributions as dist
 
-from navsds.models.association import ConstantVelocity, gauss_hermite
+from navsds.models.association import ConstantVelocity
 from navsds.models.slds import SLDSParams, TransitionKind
+from navsds.numerics.quadrature import gauss_hermite
 
 if TYPE_CHECKING:  # the evaluation layer builds on models, never the other way round at run time
     from navsds.evaluation.predictors import SLDSFitted

@@ -101,6 +101,7 @@ from navsds.evaluation.occlusion import scene_boxes
 from navsds.models.association import PedestrianSlots
 from navsds.models.scene import SceneModel, scene_inputs
 from navsds.models.visibility import box_corners_numpy, shapely_hidden, shapely_polygons
+from navsds.numerics.constants import is_possible
 
 METHODS = ("slots", "unaware", "fixed_prior")
 CSV_COLUMNS = ("scene", "method", "metric", "value")
@@ -251,7 +252,7 @@ def slot_labels(scene: Scene, model: SceneModel) -> SlotLabels:
     pair first, at most one target per slot, gated at ``GATE`` = 9.21 (module docstring)."""
     inputs, truth = scene_inputs(scene, model)
     prior = model.initial_prior(inputs.step(0))
-    valid = np.asarray(prior.logit_exists) > -1e29
+    valid = np.asarray(is_possible(prior.logit_exists))
     mean0, cov0 = np.asarray(prior.mean)[:, :2], np.asarray(prior.cov)[:, :2, :2]
     ped = np.asarray(truth.pedestrian_index)
     pos, ped_valid = scene.tracks.positions[ped], scene.tracks.valid[ped]

@@ -27,11 +27,10 @@ from jax.scipy.linalg import solve_triangular
 from jax.scipy.special import digamma, gammaln, multigammaln, xlogy
 from numpyro import handlers
 
-from navsds.inference import small_linalg
 from navsds.inference.kmeans import kmeans
 from navsds.models.mixtures import GMM, MixtureParams, check_trajectories
-
-_LOG_2PI = jnp.log(2.0 * jnp.pi)
+from navsds.numerics import small_linalg
+from navsds.numerics.constants import LOG_2PI
 
 
 class GMMState(NamedTuple):
@@ -183,7 +182,7 @@ class GMMGuide:
                 return self._log_joint_terms(self.params_at_mode(state), data)
             # N(x | m, Σ) at the mode Σ = W^-1 / (ν - D) = L L^T / (ν - D)
             c = state.dof - d
-            return (log_w + 0.5 * d * jnp.log(c) - logdet_l - 0.5 * d * _LOG_2PI)[None, :] - 0.5 * (c[:, None] * sq).T
+            return (log_w + 0.5 * d * jnp.log(c) - logdet_l - 0.5 * d * LOG_2PI)[None, :] - 0.5 * (c[:, None] * sq).T
         e_log_w = digamma(state.concentration) - digamma(jnp.sum(state.concentration))
         if self.full:
             digammas = jnp.sum(digamma(0.5 * (state.dof[:, None] - jnp.arange(d)[None, :])), 1)
@@ -194,7 +193,7 @@ class GMMGuide:
             e_prec = state.dof[:, None] / state.scale_inv  # [K, D]
             maha = self._diag_mahalanobis(e_prec, state.mean, data).T
         quad = d / state.kappa[:, None] + maha  # [K, N]
-        return (e_log_w + 0.5 * e_logdet - 0.5 * d * _LOG_2PI)[None, :] - 0.5 * quad.T
+        return (e_log_w + 0.5 * e_logdet - 0.5 * d * LOG_2PI)[None, :] - 0.5 * quad.T
 
     def _responsibilities(self, state: GMMState, data: jax.Array) -> jax.Array:
         log_rho = self._log_rho(state, data)
@@ -283,7 +282,7 @@ class GMMGuide:
         if self.full:
             return log_w[None, :] + dist.MultivariateNormal(mean, scale_tril=factor).log_prob(data[:, None, :])
         d = data.shape[1]
-        log_norm = -0.5 * (d * _LOG_2PI + jnp.sum(jnp.log(factor), 1))  # factor: variances [K, D]
+        log_norm = -0.5 * (d * LOG_2PI + jnp.sum(jnp.log(factor), 1))  # factor: variances [K, D]
         return log_w[None, :] + log_norm[None, :] - 0.5 * self._diag_mahalanobis(1.0 / factor, mean, data)
 
     def _log_prior(self, theta: tuple[jax.Array, jax.Array, jax.Array], trace: jax.Array | None = None) -> jax.Array:
@@ -309,7 +308,7 @@ class GMMGuide:
                 0.5 * (p.dof - d - 1.0) * logdet_prec - 0.5 * trace - 0.5 * p.dof * d * jnp.log(2.0)
                 - 0.5 * p.dof * logdet_w0 - multigammaln(0.5 * p.dof, d)
             )
-            log_mean = -0.5 * d * _LOG_2PI + 0.5 * d * jnp.log(p.kappa) + 0.5 * logdet_prec - 0.5 * p.kappa * quad
+            log_mean = -0.5 * d * LOG_2PI + 0.5 * d * jnp.log(p.kappa) + 0.5 * logdet_prec - 0.5 * p.kappa * quad
             return lp + jnp.sum(log_wishart + log_mean)
         precision = 1.0 / factor
         lp += jnp.sum(dist.Gamma(0.5 * p.dof, 0.5 * p.scale_inv).log_prob(precision))

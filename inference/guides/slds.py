@@ -45,10 +45,8 @@ import numpyro
 import numpyro.distributions as dist
 from jax.scipy.linalg import cho_solve
 
-from navsds.inference import flat_random
 from navsds.inference.hmm import FactoredTransitions, expected_potential, forward_backward, forward_filter
 from navsds.inference.kmeans import kmeans
-from navsds.inference.lbfgs import minimize_lbfgs
 from navsds.inference.lds import (
     BlockCholesky,
     batch_sample,
@@ -72,8 +70,9 @@ from navsds.models.slds import (
     transition_log_lik,
     transition_log_probs,
 )
-
-_LOG_2PI = jnp.log(2.0 * jnp.pi)
+from navsds.numerics import flat_random
+from navsds.numerics.constants import LOG_2PI
+from navsds.numerics.lbfgs import minimize_lbfgs
 
 
 class SLDSState(NamedTuple):
@@ -154,7 +153,7 @@ def expected_emission_log_lik(params: SLDSParams, mean: jax.Array, cov: jax.Arra
     """[T] E_q[log N(y_t | C x_t + d, diag(obs_var))] for one sequence."""
     resid = y - mean @ params.C.T - params.d
     ccov = jnp.einsum("ni,tij,nj->tn", params.C, cov, params.C)
-    return -0.5 * jnp.sum(_LOG_2PI + jnp.log(params.obs_var) + (resid**2 + ccov) / params.obs_var, axis=-1)
+    return -0.5 * jnp.sum(LOG_2PI + jnp.log(params.obs_var) + (resid**2 + ccov) / params.obs_var, axis=-1)
 
 
 # --- the guide ------------------------------------------------------------------------------------
@@ -703,7 +702,7 @@ class SLDSGuide:
             val = expected_potential(marg, pair, params.log_init, trans, jnp.where(v[:, None], dyn, 0.0)) + ent
             if not self.model.observed_state:
                 val += jnp.sum(w * expected_emission_log_lik(params, mean, cov, y))
-                val += 0.5 * jnp.sum(w) * d * (1.0 + _LOG_2PI) - 0.5 * logdet
+                val += 0.5 * jnp.sum(w) * d * (1.0 + LOG_2PI) - 0.5 * logdet
             return val
 
         return jax.vmap(one)(
@@ -943,7 +942,7 @@ class GaussianChain(dist.Distribution):
         lt_r = lt_r.at[..., :-1, :].add(jnp.einsum("...btji,...btj->...bti", self.chol.lower, resid[..., 1:, :]))
         logdet = jax.vmap(block_logdet)(self.chol)
         n = self.loc.size
-        return -0.5 * jnp.sum(lt_r**2, axis=(-3, -2, -1)) + 0.5 * jnp.sum(logdet) - 0.5 * n * _LOG_2PI
+        return -0.5 * jnp.sum(lt_r**2, axis=(-3, -2, -1)) + 0.5 * jnp.sum(logdet) - 0.5 * n * LOG_2PI
 
 
 def observed_log_likelihood(

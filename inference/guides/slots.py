@@ -66,20 +66,17 @@ import numpyro.distributions as dist
 from jax.scipy.special import xlogy
 
 from navsds.models.association import (
-    IMPOSSIBLE,
     SlotComponents,
     SlotPrior,
     box_halfplanes,
-    chol2,
-    gauss_hermite,
     gaussian_sum,
-    inv2,
     pad_halfplanes,
 )
 from navsds.models.scene import SceneModel, StepInputs
 from navsds.models.visibility import Polygons, points_inside_halfplanes, polygon_halfplanes
-
-_LOG_2PI = float(np.log(2.0 * np.pi))
+from navsds.numerics.constants import IMPOSSIBLE, LOG_2PI
+from navsds.numerics.quadrature import gauss_hermite
+from navsds.numerics.small_linalg import chol2, inv2
 
 
 class StepTerms(NamedTuple):
@@ -428,7 +425,7 @@ def initial_association(terms: StepTerms, state: SlotsQState) -> jax.Array:
         y = terms.obs[l_slot]
         s_inv, det = inv2(cov + var * eye)
         diff = y[None] - mean
-        log_n = -0.5 * _quad2(diff, s_inv) - _LOG_2PI - 0.5 * jnp.log(det)
+        log_n = -0.5 * _quad2(diff, s_inv) - LOG_2PI - 0.5 * jnp.log(det)
         log_e = terms.detect_gain[l_slot] + np.log(2 * np.pi) + jnp.log(var) + log_n  # [M]
         pair = _log_pair(logit)
         # PDA where the report favours the slot (log_e > 0); where it does not, the mean-field row

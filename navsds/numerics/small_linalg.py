@@ -143,3 +143,20 @@ __all__ = [
     "vector_lower_solve",
     "vector_lower_transpose_solve",
 ]
+
+
+def chol2(a: jax.Array) -> jax.Array:
+    """[..., 2, 2] lower Cholesky factor of symmetric positive-definite ``a`` [..., 2, 2], closed form
+    (XLA's batched LAPACK calls cost far more than these few flops for tiny matrices on CPU)."""
+    l11 = jnp.sqrt(a[..., 0, 0])
+    l21 = a[..., 1, 0] / l11
+    l22 = jnp.sqrt(jnp.maximum(a[..., 1, 1] - l21**2, 0.0))
+    zero = jnp.zeros_like(l11)
+    return jnp.stack([jnp.stack([l11, zero], -1), jnp.stack([l21, l22], -1)], -2)
+
+
+def inv2(a: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(inverse [..., 2, 2], determinant [...]) of ``a`` [..., 2, 2], closed form."""
+    det = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
+    adj = jnp.stack([jnp.stack([a[..., 1, 1], -a[..., 0, 1]], -1), jnp.stack([-a[..., 1, 0], a[..., 0, 0]], -1)], -2)
+    return adj / det[..., None, None], det

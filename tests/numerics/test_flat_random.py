@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from navsds.inference import flat_random
+from navsds.numerics import flat_random
 
 SHAPES = [(7,), (10, 4), (3, 5, 2), (2, 1, 3, 4)]
 

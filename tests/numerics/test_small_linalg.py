@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from navsds.inference import small_linalg as sl
+from navsds.numerics import small_linalg as sl
 
 
 def _spd(rng, shape, d):

@@ -9,7 +9,7 @@ import optax
 import pytest
 import scipy.optimize
 
-from navsds.inference.lbfgs import minimize_lbfgs
+from navsds.numerics.lbfgs import minimize_lbfgs
 
 
 def logistic_problem(seed=0, n=400, d=5):
