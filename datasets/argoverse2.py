@@ -1,29 +1,6 @@
-"""Argoverse 2 (AV2): motion-forecasting scenarios and sensor-dataset logs with 3-D cuboid tracks.
-
-Two source kinds, both read with pyarrow:
-
-- **Motion-forecasting scenario**: a folder holding ``scenario_<id>.parquet`` (one row per
-  (track, timestep)) and ``log_map_archive_<id>.json``; the parquet file itself is also a source.
-  110 steps of 0.1 s, current step 49, city-frame positions, velocities and headings, no box sizes.
-- **Sensor log**: a folder holding ``annotations.feather`` (one row per (track, lidar sweep), box
-  poses in the *ego* frame), ``city_SE3_egovehicle.feather`` (ego poses in the city frame) and
-  ``map/log_map_archive_*.json``. Boxes are composed with the ego pose at the same timestamp, so
-  the scene is in the city frame like the map.
-
-Conventions fixed here (and tested):
-
-- Quaternions are scalar-first ``(qw, qx, qy, qz)`` and rotate the object frame into the parent
-  frame (AV2's ``city_SE3_egovehicle`` maps ego coordinates to city coordinates).
-- A sensor log's steps are its sorted unique annotation timestamps (lidar sweeps); ``dt`` is the
-  nominal 0.1 s of the 10 Hz lidar, so logs batch together, and the recorded sweep times (which
-  jitter by a few ms) are kept in ``Scene.timestamps``. A median spacing off 10 Hz by more than 5 %
-  is refused; a gap over 1.5 x the median (a dropped sweep) is logged as a warning.
-- Sensor-log velocities are not in the data: they are left to :func:`make_tracks`, which takes
-  central differences of the city-frame positions.
-- The sensor-log ego is an extra last track, id ``"ego"``, type ``"vehicle"``, extents unknown (0).
-- ``Scene.extras["num_interior_pts"]`` [A, T] int64: lidar points inside the box, so 0 means
-  "annotated but no lidar return"; -1 where there is no box (invalid step) and for the ego.
-"""
+"""Argoverse 2 (AV2) motion-forecasting scenarios and sensor-dataset logs with 3-D cuboid tracks, read
+with pyarrow into :class:`Scene` objects in the city frame. The layouts and the conventions fixed
+here (quaternions, sweep timing, the ego track, ``num_interior_pts``): :doc:`/data`."""
 
 from __future__ import annotations
 
@@ -212,7 +189,7 @@ def _read_table(path: Path, columns: Sequence[str], optional: Sequence[str] = ()
     parquet = path.suffix == ".parquet"
     try:
         if parquet:
-            # ParquetFile, not pq.read_table: the latter starts pyarrow.dataset (~0.35 s once).
+            # ParquetFile, not pq.read_table: the latter starts pyarrow.dataset, a fixed cost per process
             source = pq.ParquetFile(path)
             names = source.schema_arrow.names
         else:

@@ -1,19 +1,6 @@
-"""ETH/UCY pedestrian trajectories in the Social-GAN text format, and the standard splits.
-
-A source is one ``.txt`` file with a row per (frame, pedestrian)::
-
-    frame_id <TAB> ped_id <TAB> x <TAB> y        (floats; x, y in metres, world frame)
-
-Frame ids step by 10 between annotations at 25 fps, so one step is 0.4 s (2.5 Hz). Each file is
-one :class:`Scene` whose step grid runs from the first to the last annotated frame in strides of
-the frame step. Some files have gaps longer than one stride (frames nobody was annotated in);
-those gaps are kept as steps at which no pedestrian is valid, so step differences stay time
-differences and the velocities :func:`make_tracks` differentiates never jump a gap.
-
-The benchmark protocol (Social-GAN, Social-STGCNN, ...) cuts windows of 8 observed + 12 predicted
-*annotated* frames, not grid steps; :func:`sequence_windows` reproduces it on a scene's tracks, and
-:func:`leave_one_out` finds the files of the five leave-one-scene-out splits.
-"""
+"""ETH/UCY pedestrian trajectories in the Social-GAN text format (one scene per file, 2.5 Hz, gaps
+kept as steps nobody is valid at), and the benchmark's windows and leave-one-scene-out splits
+(:doc:`/data`)."""
 
 from __future__ import annotations
 

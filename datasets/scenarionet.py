@@ -1,17 +1,6 @@
-"""ScenarioNet "scenario description" pickles (one scenario per ``.pkl``), e.g. nuScenes converted
-by ScenarioNet (see ``nuscenes_mini_scenarionet/SOURCE.md``).
-
-Layout: a dict with ``id``, ``version``, ``length`` (steps), ``metadata`` (``sdc_id``,
-``sample_rate`` in seconds, ...), ``tracks`` (track id -> ``type``, ``state``, ``metadata``),
-``dynamic_map_states`` and ``map_features`` (feature id -> ``type``, ``polyline`` and/or
-``polygon``). ``state`` holds ``position`` (T, 3), ``heading`` (T,), ``velocity`` (T, 2), ``valid``
-(T,) float 0/1, and ``length`` / ``width`` / ``height`` (T, 1).
-
-Pickles can run arbitrary code when loaded, so :func:`restricted_load` admits only the globals a
-scenario needs (numpy array reconstruction and builtin containers) and refuses everything else
-before it is called. The ScenarioNet index files ``dataset_summary.pkl`` / ``dataset_mapping.pkl``
-describe a folder of scenarios and are not scenarios themselves; :func:`is_source` skips them.
-"""
+"""ScenarioNet "scenario description" pickles (one scenario per ``.pkl``, e.g. nuScenes), loaded by a
+restricted unpickler that admits only numpy arrays and builtin containers, since a pickle can run
+arbitrary code when loaded (:doc:`/data`)."""
 
 from __future__ import annotations
 

@@ -1,14 +1,7 @@
-"""Finding and streaming scenes: one entry point over every source format.
-
-A *source* is the smallest unit a format reads: a TFRecord file, a JSON file, a pickle, an
-ETH/UCY text file, an Argoverse 2 scenario or log folder. Each format module offers
-
-- ``is_source(path: Path) -> bool``: whether ``path`` is one of its sources, and
-- ``read_source(path: Path) -> Iterator[Scene]``: the scenes in it, read lazily.
-
-:func:`iter_scenes` walks files, folders and globs in sorted order and yields scene by scene, so a
-directory of a thousand TFRecord shards is read in bounded memory.
-"""
+"""Finding and streaming scenes: one entry point over every source format. Each format module offers
+``is_source(path) -> bool`` and ``read_source(path) -> Iterator[Scene]`` (lazily);
+:func:`iter_scenes` walks files, folders and globs in sorted order and yields scene by scene, in
+bounded memory."""
 
 from __future__ import annotations
 

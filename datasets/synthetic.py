@@ -1,18 +1,7 @@
-"""Synthetic traffic scenes with known ground truth: the embedded default data set.
-
-Each scene is a straight two-lane road along x with a cross street and a crosswalk:
-
-- the ego (index 0) drives eastbound past a row of parked cars at the kerb;
-- moving vehicles cruise in either lane and switch intent once, mid-trajectory, to accelerate,
-  brake to a stop, or turn left / right (a quarter circle);
-- pedestrians walk along the sidewalks, stand, or cross the road;
-- some pedestrians stand hidden in the gap just ahead of a parked car (in its shadow as seen by the
-  approaching ego) and may step out into the road later — the case the occlusion models are built for.
-
-Ground truth lives in ``Scene.extras``: ``intent`` [A, T] (index into :data:`INTENTS`, -1 where
-invalid), ``occluder`` [A] (index of the parked car a pedestrian hides behind, -1 for none) and
-``parked`` [A] bool. Scene ``i`` of seed ``s`` is the same whatever the number of scenes asked for.
-"""
+"""Synthetic traffic scenes with known ground truth, the embedded default data set: a two-lane road
+with a cross street and a crosswalk, vehicles that switch intent once, pedestrians, and pedestrians
+hidden behind parked cars who may step out later (the occlusion case). Ground truth in
+``Scene.extras`` (:doc:`/data`); scene ``i`` of seed ``s`` is the same whatever the number asked for."""
 
 from __future__ import annotations
 

@@ -1,19 +1,10 @@
-"""TFRecord files: streaming reader and writer of the record framing, with CRC-32C checks.
-
-A TFRecord file is a sequence of records, each framed as::
-
-    uint64 length              (little-endian)
-    uint32 masked_crc32c(the 8 length bytes)
-    bytes  data[length]
-    uint32 masked_crc32c(data)
-
-where ``masked(crc) = ((crc >> 15) | (crc << 17)) + 0xa282ead8 (mod 2**32)`` and the CRC is CRC-32C
-(Castagnoli). Files are read with ``file.read`` record by record, so a shard of any size streams in
-memory bounded by its largest record. Only uncompressed files are handled (WOMD ships them so).
+"""TFRecord files: a streaming reader and writer of the record framing, with CRC-32C checks, so WOMD
+shards are read without TensorFlow, record by record in memory bounded by the largest record
+(uncompressed files only, as WOMD ships them; the framing: :doc:`/data`).
 
 CRC-32C comes from the ``google-crc32c`` package (C, hardware accelerated) where it is installed;
-otherwise a pure-Python table-driven implementation gives the same values at about 6 MB/s
-(roughly a thousand times slower: a 1 MB WOMD record then costs ~0.2 s to verify).
+otherwise a pure-Python table-driven implementation gives the same values, far slower
+(bench/README.md).
 """
 
 from __future__ import annotations

@@ -1,29 +1,6 @@
-"""Waymo Open Motion Dataset (WOMD) TFRecord files: Scenario protos and tf.Example records.
-
-A source is one TFRecord file (``*.tfrecord`` or a shard such as ``training.tfrecord-00000-of-01000``).
-Each record is one scene, in either of the two formats Waymo distributes:
-
-- a serialized ``waymo.open_dataset.Scenario`` (the "scenario" format): every track of the scene,
-  91 steps of 0.1 s, with the full vector map;
-- a serialized ``tf.train.Example`` (the "tf_example" format): a fixed number of agent slots
-  (128) with ``state/past/*`` (10 steps), ``state/current/*`` (1) and ``state/future/*`` (80)
-  features, and the map as ``roadgraph_samples/*`` points.
-
-The format is decided per record, so a file may mix them. Both become a :class:`Scene` in the frame of
-the recording (metres, radians counter-clockwise from +x). WOMD does not wrap headings to [-pi, pi)
-(values up to about 10 rad occur); :func:`make_tracks` wraps them, as it does for every source.
-In the tf.Example format the slots that are invalid at every step are padding; they are dropped
-(their number is logged at DEBUG level).
-
-Per-agent extras (``Scene.extras``, leading axis [A]):
-
-- ``"z"`` [A, T] metres, box centre height (0 where invalid);
-- ``"difficulty"`` [A] int, the prediction difficulty of tracks to predict (0 none, 1, 2), -1 for
-  other tracks;
-- ``"objects_of_interest"`` [A] bool, the agents of the interactive pair/group.
-
-Traffic-signal states are not converted (the data contract has no place for them).
-"""
+"""Waymo Open Motion Dataset (WOMD) TFRecord files, Scenario protos and tf.Example records alike
+(decided per record), read into :class:`Scene` objects without TensorFlow. The formats, the extras
+kept and what is not converted: :doc:`/data`."""
 
 from __future__ import annotations
 

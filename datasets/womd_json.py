@@ -1,15 +1,6 @@
-"""Waymo Open Motion Dataset scenarios as converted to JSON by GPUDrive (one scenario per file).
-
-Layout (see ``womd_gpudrive_json/SOURCE.md``): the top level holds ``scenario_id``, ``objects``,
-``roads``, ``tl_states`` and ``metadata``. Each object carries per-step ``position`` {x, y, z},
-``velocity`` {x, y}, ``heading`` and ``valid`` lists (91 steps at 10 Hz; WOMD's "current" step is
-10), one ``length`` / ``width`` / ``height`` and its WOMD ``type`` and ``id``. Invalid steps hold the
-sentinel -10000 in every geometric field; the loader masks it, and refuses it at a step marked valid.
-
-Not carried into :class:`Scene`: ``tl_states`` (per signal, not per agent, so it has no place in
-``Scene.extras``), ``goalPosition``, ``mark_as_expert`` (GPUDrive simulator flags) and
-``objects_of_interest``.
-"""
+"""Waymo Open Motion Dataset scenarios as converted to JSON by GPUDrive (one scenario per file); the
+-10000 sentinel of invalid steps becomes the mask, and is refused at a step marked valid
+(:doc:`/data`)."""
 
 from __future__ import annotations
 
@@ -24,19 +15,16 @@ import numpy as np
 from navsds.datasets.errors import DataError
 from navsds.datasets.types import MapFeature, Scene, make_tracks
 
-logger = logging.getLogger(__name__)
+# GPUDrive converts WOMD: the same 10 Hz grid (DT), and WOMD's ObjectType names (KNOWN_TYPES)
+from navsds.datasets.womd import DT, KNOWN_TYPES
 
-#: Seconds between steps: WOMD is sampled at 10 Hz.
-DT = 0.1
+logger = logging.getLogger(__name__)
 
 #: WOMD's "current" step: 1.1 s of history (steps 0..10), 8 s of future.
 CURRENT_INDEX = 10
 
 #: Value GPUDrive writes into position / velocity / heading at invalid steps.
 SENTINEL = -10000.0
-
-#: Object types the GPUDrive converter writes (its names for WOMD's ObjectType enum).
-KNOWN_TYPES = frozenset({"vehicle", "pedestrian", "cyclist", "other", "unset"})
 
 #: Bytes read by :func:`is_source` to recognise a scenario without parsing the whole file.
 _SNIFF_BYTES = 4096

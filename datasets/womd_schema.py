@@ -1,24 +1,6 @@
-"""Protobuf message classes for the WOMD records, built at runtime from our own minimal schema.
-
-Two record formats are covered, each by its own file descriptor in a private descriptor pool (so
-that nothing clashes with a TensorFlow or waymo-open-dataset install in the same process):
-
-- ``waymo.open_dataset.Scenario`` and the messages it holds (tracks, object states, map features,
-  traffic-signal states): :data:`Scenario`, :data:`Track`, :data:`ObjectState`, :data:`MapFeature`,
-  :data:`MapPoint`, ... Only the fields navsds reads are declared; everything else in a record (lidar,
-  camera tokens, lane neighbours) is kept by protobuf as unknown fields and ignored.
-- ``tensorflow.Example`` (the WOMD "tf_example" format): :data:`Example`, :data:`Features`,
-  :data:`Feature`, :data:`BytesList`, :data:`FloatList`, :data:`Int64List`.
-
-Field numbers follow the published ``scenario.proto`` / ``map.proto`` (waymo-open-dataset) and
-``example.proto`` / ``feature.proto`` (TensorFlow); the definitions here are written from scratch
-with ``descriptor_pb2``, so neither TensorFlow, the waymo package nor protoc is needed.
-
-Enumerations (object type, difficulty, signal state) are declared as plain ``int32`` fields. The
-source files are proto2, whose enums are closed: a value outside the enum would be moved to the
-unknown fields and read back as 0 ("unset"), silently hiding a bad record. As integers, the raw value
-reaches the loader, which validates it (:data:`OBJECT_TYPES`).
-"""
+"""Protobuf message classes for the WOMD records (``Scenario`` and ``tf.train.Example``), built at
+runtime from our own minimal schema in a private descriptor pool, so that neither TensorFlow, the
+waymo package nor protoc is needed and nothing clashes with them in one process (:doc:`/data`)."""
 
 from __future__ import annotations
 
