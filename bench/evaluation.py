@@ -6,7 +6,7 @@ right; weights drawn per agent), each sample an intent, a speed around the agent
 turn rate around the intent's (sd 0.02 rad/s) and position noise growing with the horizon, so every
 step's cloud has two or three modes that spread with time.
 
-navsds: :func:`navsds.evaluation.predictive.summarise_samples` (MAP-EM of ``GMMGuide``, K components,
+navsds: :func:`navsds.evaluation.summaries.summarise_samples` (MAP-EM of ``GMMGuide``, K components,
 ``--iters`` sweeps after the k-means++ start, all A x H clouds in one compiled call, mapped over
 chunks of agents). ``compile_s`` from ``.lower().compile()``; ``navsds_s`` is the median of
 ``--repeats`` calls of the compiled function, per unit "summary" (one summary of all A x H clouds).
@@ -89,8 +89,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from navsds.evaluation.metrics import evaluate  # noqa: E402
-from navsds.evaluation.predictive import MIN_STD, _summarise, default_chunk_size  # noqa: E402
-from navsds.models.predictive import TrajectoryMixture, mixture_log_prob  # noqa: E402
+from navsds.evaluation.summaries import MIN_STD, _summarise, default_chunk_size  # noqa: E402
+from navsds.models.trajectory_mixture import TrajectoryMixture, mixture_log_prob  # noqa: E402
 
 DT = 0.1  # seconds per step
 

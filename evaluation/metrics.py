@@ -1,26 +1,8 @@
-"""Metrics of per-step Gaussian-mixture predictions (:class:`~navsds.models.predictive.TrajectoryMixture`).
-
-Every per-step metric takes a mixture with leading [A, H] (agents, future steps; weights [A, H, K],
-means [A, H, K, 2], covariances [A, H, K, 2, 2], metres) and the true positions ``truth`` [A, H, 2],
-and returns [A, H]: the Table 1 runner averages them per horizon or overall (:func:`evaluate` does
-both, with a validity mask). The cores are pure ``jnp`` functions (they also accept any leading
-batch shape, and run under ``jax.jit``); outside a trace each public function first checks its input
-and raises ``ValueError`` naming the argument (shapes, non-finite values, weights that do not sum to
-1 within :data:`WEIGHT_TOLERANCE`, covariances that are not symmetric positive definite, levels
-outside (0, 1)).
-
-With ``w_k, μ_k, Σ_k`` the step's mixture and ``y`` the true position:
-
-- displacement error ``DE = Σ_k w_k ||μ_k - y||`` (metres). ADE is its mean over valid agent-steps;
-  FDE its mean over agents at each agent's last valid step (the final step H-1 for complete data).
-- NCE, the paper's normalized calibration error, ``NCE = Σ_k w_k | ||μ_k - y|| - sqrt(tr Σ_k) |``
-  (metres): see :func:`normalized_calibration_error` for why ``sqrt(tr Σ_k)``.
-- NLL ``= -log Σ_k w_k N(y | μ_k, Σ_k)`` (nats).
-- HDR coverage: whether ``y`` lies in the highest-density region of the step's mixture holding
-  probability ``level`` (:func:`hdr_mass`, :func:`in_region`), and its frequency (:func:`coverage`,
-  :func:`calibration_curve`).
-- minADE_k / minFDE_k over sampled futures (:func:`min_displacement`).
-"""
+"""The paper's metrics of per-step Gaussian-mixture predictions
+(:class:`~navsds.models.trajectory_mixture.TrajectoryMixture`): displacement errors (ADE, FDE,
+minADE_k / minFDE_k), NCE, NLL, HDR coverage and calibration, each [A, H] per agent and step
+(definitions: :doc:`/evaluation`). Pure ``jnp`` cores that run under ``jit``; outside a trace every
+public function first checks its input and raises ``ValueError`` naming the argument."""
 
 from __future__ import annotations
 
@@ -33,8 +15,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navsds.models.predictive import TrajectoryMixture, mixture_log_prob
+from navsds.models.trajectory_mixture import TrajectoryMixture, mixture_log_prob
 from navsds.numerics import flat_random
+from navsds.numerics.constants import LOG_2PI
+from navsds.numerics.tracing import is_concrete
 
 #: Largest allowed ``|Σ_k w_k - 1|`` (float32 sums of 10 weights stay well inside it).
 WEIGHT_TOLERANCE = 1e-4
@@ -46,7 +30,7 @@ COVERAGE_LEVELS = (0.5, 0.9, 0.95)
 CALIBRATION_LEVELS = tuple(round(0.05 * i, 2) for i in range(1, 20))
 
 #: Draws x components evaluated at once by the Monte Carlo HDR estimator when ``chunk_size`` is None
-#: (a few hundred MB of working memory in float64).
+#: (bounds its working memory; bench/README.md has the sizes).
 HDR_ELEMENTS = 2**22
 
 
@@ -68,10 +52,6 @@ class MetricReport(NamedTuple):
 
 
 # --- input checks --------------------------------------------------------------------------------
-
-
-def _is_concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(xs))
 
 
 def _first_bad(bad: np.ndarray) -> tuple[int, ...]:
@@ -102,7 +82,7 @@ def check_prediction(mixture: TrajectoryMixture, truth: jax.Array, mask: jax.Arr
         raise ValueError(f"truth must be {(*lead, 2)} to match the mixture, got {jnp.shape(truth)}")
     if mask is not None and jnp.shape(mask) != lead:
         raise ValueError(f"mask must be {lead} to match the mixture, got {jnp.shape(mask)}")
-    if not _is_concrete(mixture, truth, mask):
+    if not is_concrete(mixture, truth, mask):
         return
     valid = np.ones(lead, bool) if mask is None else np.asarray(mask, bool)
     y = np.asarray(truth)
@@ -213,7 +193,8 @@ def normalized_calibration_error(mixture: TrajectoryMixture, truth: jax.Array) -
 
 
 def negative_log_likelihood(mixture: TrajectoryMixture, truth: jax.Array) -> jax.Array:
-    """[A, H] ``-log p(y)`` under each step's mixture (nats; :func:`~navsds.models.predictive.mixture_log_prob`)."""
+    """[A, H] ``-log p(y)`` under each step's mixture (nats;
+    :func:`~navsds.models.trajectory_mixture.mixture_log_prob`)."""
     check_prediction(mixture, truth)
     return _nll(mixture, truth)
 
@@ -233,16 +214,16 @@ def _exact_mass(mixture: TrajectoryMixture, truth: jax.Array) -> jax.Array:
 
 def _planar_log_density(weights: jax.Array, means: jax.Array, covs: jax.Array, x: jax.Array) -> jax.Array:
     """[N] log density of points ``x`` [N, 2] under one step's mixture (weights [K], means [K, 2],
-    covariances [K, 2, 2]): :func:`~navsds.models.predictive.mixture_log_prob` with the 2 x 2 inverse
-    and determinant in closed form. The Monte Carlo HDR estimator evaluates it at num_draws x K points
-    per agent-step, where numpyro's batched Cholesky solves cost 2.3x the time and 2.4x the compile
-    time on CPU (measured at 800 agent-steps x 2000 draws x K = 10); the tests hold the two equal."""
+    covariances [K, 2, 2]): :func:`~navsds.models.trajectory_mixture.mixture_log_prob` with the 2 x 2 inverse
+    and determinant in closed form: the Monte Carlo HDR estimator evaluates it at num_draws x K points
+    per agent-step, where numpyro's batched Cholesky solves cost several times the run and compile
+    time on CPU (bench/README.md); the tests hold the two equal."""
     a, b, d = covs[..., 0, 0], 0.5 * (covs[..., 0, 1] + covs[..., 1, 0]), covs[..., 1, 1]
     det = a * d - b * b
     diff = x[:, None, :] - means  # [N, K, 2]
     dx, dy = diff[..., 0], diff[..., 1]
     maha = (d * dx**2 - 2.0 * b * dx * dy + a * dy**2) / det
-    log_comp = jnp.log(weights) - jnp.log(2.0 * jnp.pi) - 0.5 * jnp.log(det) - 0.5 * maha
+    log_comp = jnp.log(weights) - LOG_2PI - 0.5 * jnp.log(det) - 0.5 * maha
     return jax.nn.logsumexp(log_comp, axis=-1)
 
 
@@ -341,7 +322,7 @@ def in_region(
     """[A, H] bool: the truth lies in the highest-density region of the step's mixture holding
     probability ``level`` (``hdr_mass(...) <= level``; exact for K = 1: ``r² <= -2 log(1 - level)``,
     Monte Carlo from the mixture for K > 1 — see :func:`hdr_mass`)."""
-    if _is_concrete(level):
+    if is_concrete(level):
         _check_levels(level, "level")
     return hdr_mass(mixture, truth, rng_key, num_draws, chunk_size) <= level
 
@@ -438,7 +419,7 @@ def min_displacement(
     if mask is not None and jnp.shape(mask) != (a, h):
         raise ValueError(f"mask must be {(a, h)}, got {jnp.shape(mask)}")
     valid = jnp.ones((a, h), bool) if mask is None else jnp.asarray(mask, bool)
-    if _is_concrete(samples, truth, mask):
+    if is_concrete(samples, truth, mask):
         v = np.asarray(valid)
         bad = v & ~np.all(np.isfinite(np.asarray(truth)), axis=-1)
         if bad.any():

@@ -1,6 +1,6 @@
 """The trajectory predictors of the paper's Table 1 behind one interface: fit on training tracks,
 then predict, for test agents observed over their first ``context`` steps, a per-step Gaussian
-mixture (:class:`~navsds.models.predictive.TrajectoryMixture`) over the rest of the track.
+mixture (:class:`~navsds.models.trajectory_mixture.TrajectoryMixture`) over the rest of the track.
 
 - :class:`GMMPredictor` — a Gaussian mixture over whole future trajectories (steps 1..T-1 of each
   agent's egocentric frame), closed-form CAVI; the same mixture for every agent.
@@ -11,7 +11,8 @@ mixture (:class:`~navsds.models.predictive.TrajectoryMixture`) over the rest of 
   ``num_samples`` sampled futures, summarised per step by a fitted mixture (the paper's protocol).
 
 Predictors are frozen dataclasses of hyperparameters; ``fit`` returns the fitted state (no hidden
-mutable state), ``predict`` takes it. Data travel as a :class:`TrajectorySet`.
+mutable state), ``predict`` takes it. Data travel as a
+:class:`~navsds.evaluation.trajectory_splits.TrajectorySet`.
 """
 
 from __future__ import annotations
@@ -23,7 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navsds.evaluation.predictive import summarise_samples
+from navsds.evaluation.summaries import summarise_samples
+from navsds.evaluation.trajectory_splits import TrajectorySet
 from navsds.inference.cavi import CAVI
 from navsds.inference.forecast import predict as slds_predict
 from navsds.inference.guides.conditional_gmm import fit_svi
@@ -31,35 +33,9 @@ from navsds.inference.guides.gmm import GMMGuide
 from navsds.inference.guides.slds import SLDSGuide
 from navsds.models.conditional import ConditionalGMM, FeatureScaling, standardise
 from navsds.models.mixtures import GMM, MixtureParams, empirical_prior, flatten_future, step_mixture
-from navsds.models.predictive import TrajectoryMixture, mixture_mode
 from navsds.models.slds import SLDS, GaussianEmissions, Transitions
+from navsds.models.trajectory_mixture import TrajectoryMixture, mixture_mode
 from navsds.numerics import flat_random
-
-
-class TrajectorySet(NamedTuple):
-    """Agents' tracks in their own egocentric frames at step 0, all valid.
-
-    Attributes:
-        positions: [A, T, 2] metres (step 0 is the origin).
-        velocities: [A, T, 2] metres per second, in the same frame.
-        features: [A, F] the initial pose in the ego's frame (cGMM features), or None.
-    """
-
-    positions: np.ndarray
-    velocities: np.ndarray
-    features: np.ndarray | None = None
-
-    @property
-    def num_agents(self) -> int:
-        return self.positions.shape[0]
-
-    @property
-    def num_steps(self) -> int:
-        return self.positions.shape[1]
-
-    def subset(self, index: np.ndarray) -> TrajectorySet:
-        feats = None if self.features is None else self.features[index]
-        return TrajectorySet(self.positions[index], self.velocities[index], feats)
 
 
 class Prediction(NamedTuple):
@@ -342,16 +318,15 @@ class ConstantVelocityPredictor:
 
 
 def most_likely(prediction: Prediction) -> jax.Array:
-    """[A, H, 2] the single most likely future.
+    """[A, H, 2] the single most likely future (metres).
 
     - A trajectory mixture (component k is one path): the heaviest component's path, the mean of the
       most likely mode, as Trajectron++'s "most likely" takes its most likely latent's mean. Each
-      step's density mode instead can jump to a narrow, light component: measured on ETH/UCY, the
-      cGMM's single ADE went from 0.981 to 1.387 (eth) and 0.384 to 1.042 (hotel) that way.
+      step's density mode instead can jump to a narrow, light component, which made the cGMM's
+      single-future ADE on ETH/UCY markedly worse (bench/README.md).
     - Per-step mixtures (``step_mixtures``, the rSLDS's summaries of sampled futures): no component
-      spans the steps, so each step's mode (:func:`~navsds.models.predictive.mixture_mode`). The
-      heaviest component's mean is a noisy mode there (measured on ETH/UCY: hotel ADE 0.372 against
-      0.342 for the mode, eth 0.940 against 0.915)."""
+      spans the steps, so each step's mode (:func:`~navsds.models.trajectory_mixture.mixture_mode`);
+      the heaviest component's mean is a noisy mode there."""
     if prediction.step_mixtures:
         return mixture_mode(prediction.mixture)
     best = jnp.argmax(prediction.mixture.weights, axis=-1)  # [A, H]

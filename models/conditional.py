@@ -1,32 +1,11 @@
 """The conditional GMM (the paper's cGMM): a fitted trajectory GMM whose mixing logits, component
-means and log standard deviations are shifted by linear functions of the agent's initial state.
-
-For agent ``n`` with standardised features ``f_n`` [F] and base mixture (weights ``π``, means ``μ``,
-per-dimension standard deviations ``σ``, all from a fitted :class:`~navsds.models.mixtures.GMM`)::
-
-    logits_nk   = log π_k + f_n · A[:, k]
-    mean_nkd    = μ_kd + σ_kd (f_n · B[:, k, d])
-    log σ_nkd   = log σ_kd + f_n · C[:, k, d]
-    x_n | z_n=k ~ Normal(mean_nk, σ_nk)   (diagonal; the paper's log-stds are per dimension)
-
-The linear weights ``A`` [F, K], ``B`` [F, K, D], ``C`` [F, K, D] are sample sites with
-``Normal(0, prior_scale)`` priors, so SVI with AutoDelta is the paper's full-batch gradient descent
-(MAP, a ridge penalty) and AutoNormal gives uncertainty over them. The component ``z_n`` is an
-enumerated site. With all weights zero the cGMM is exactly its base mixture.
-
-The mean residual is in units of the base component's standard deviation (``σ_kd B``) rather than
-in metres: one prior scale then means the same thing for every dimension (a 9 s future spans tens of
-metres at the end and centimetres at the start), and gradient steps of a fixed size move every
-dimension by a comparable fraction of its spread. It is a reparametrisation of the paper's linear
-residual, not a different model (``σ_kd`` is a constant of the base).
-
-Features: :func:`initial_state_features` gives the agent's pose at the first step in a frame shared
-by the scene (the ego's frame), which the egocentric trajectory frame has zeroed out; see there.
-"""
+means and log standard deviations shift with linear functions of the agent's standardised
+initial-state features (equations and sites: :doc:`/models/mixtures`). The features themselves are
+a data transform, :mod:`navsds.datasets.pose_features`."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -37,71 +16,10 @@ import numpyro
 import numpyro.distributions as dist
 from numpyro import handlers
 
-from navsds.datasets.selection import Selection
-from navsds.datasets.transforms import Frames, shared_frame, to_frame
-from navsds.datasets.types import AgentTracks, Scene, wrap_angle
 from navsds.models.mixtures import MixtureParams
+from navsds.numerics.tracing import is_concrete
 
-#: Names of the columns of :func:`initial_state_features`.
-FEATURE_NAMES = ("x", "y", "cos_heading", "sin_heading", "speed")
-
-
-# --- features ----------------------------------------------------------------------------------------
-
-
-def initial_state_features(tracks: AgentTracks, frames: Frames, step: int = 0) -> np.ndarray:
-    """The agent's pose at ``step`` in ``frames``: [A, 5] columns :data:`FEATURE_NAMES`.
-
-    Why these: each trajectory is modelled in its own frame at the first step, which maps its
-    position to (0, 0) and its heading to 0 — the "pose at the first step" the cGMM conditions on
-    must therefore come from a frame shared by the scene, e.g. the ego's frame at step 0
-    (:func:`ego_frames`). There the position says where the agent is relative to the road the ego
-    is on (which lane, how far from a junction) and the heading its direction of travel; heading
-    enters as (cos, sin) because an oncoming vehicle's heading sits at ±π, where the raw angle
-    wraps and a linear layer would see noise. Speed is frame-independent and is what the
-    egocentric futures scale with (a faster car covers more ground before it brakes or turns).
-
-    Args:
-        tracks: A agents, valid at ``step``.
-        frames: one frame per agent (e.g. :func:`ego_frames`, or
-            :func:`~navsds.datasets.transforms.shared_frame` for one scene).
-        step: the reference step.
-
-    Returns:
-        [A, 5] float64, unstandardised (see :func:`standardise`).
-    """
-    if not -tracks.num_steps <= step < tracks.num_steps:
-        raise ValueError(f"step {step} outside the {tracks.num_steps} steps of the tracks")
-    if frames.origin.shape != (tracks.num_agents, 2):
-        raise ValueError(f"frames: {frames.origin.shape[0]} frames for {tracks.num_agents} agents")
-    missing = ~tracks.valid[:, step]
-    if missing.any():
-        raise ValueError(f"tracks: agent {int(np.flatnonzero(missing)[0])} is not valid at step {step}; "
-                         "its initial state is undefined")
-    position = to_frame(tracks.positions[:, step], frames)  # [A, 2]
-    heading = wrap_angle(tracks.headings[:, step] - frames.yaw)
-    speed = np.linalg.norm(tracks.velocities[:, step], axis=-1)
-    return np.column_stack([position, np.cos(heading), np.sin(heading), speed])
-
-
-def ego_frames(scenes: Sequence[Scene], selection: Selection, step: int = 0) -> Frames:
-    """For every selected trajectory, the ego's frame at ``step`` in the scene it came from (the
-    shared frame :func:`initial_state_features` expects for a :class:`~navsds.datasets.selection.Selection`,
-    whose stacked tracks no longer know their scene's ego)."""
-    by_id = {scene.id: scene for scene in scenes}
-    origin = np.zeros((len(selection), 2))
-    yaw = np.zeros(len(selection))
-    for scene_id in np.unique(selection.scene_ids.astype(str)):
-        scene = by_id.get(scene_id)
-        if scene is None:
-            raise ValueError(f"scenes: the selection's scene {scene_id!r} is not among the scenes given")
-        if scene.tracks.ego_index is None:
-            raise ValueError(f"scenes: scene {scene_id!r} has no ego, so no shared ego frame")
-        frame = shared_frame(scene.tracks, scene.tracks.ego_index, step)
-        rows = selection.scene_ids.astype(str) == scene_id
-        origin[rows] = frame.origin[0]
-        yaw[rows] = frame.yaw[0]
-    return Frames(origin=origin, yaw=yaw, step=step)
+# --- feature standardisation ------------------------------------------------------------------------
 
 
 class FeatureScaling(NamedTuple):
@@ -156,14 +74,14 @@ class LinearWeights(NamedTuple):
     log_stds: jax.Array
 
 
-def _is_concrete(x: object) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
 @dataclass(frozen=True)
 class ConditionalGMM:
-    """The conditional GMM (see the module docstring) over flattened trajectories ``data`` [N, D]
-    given standardised features [N, F].
+    """The conditional GMM over flattened trajectories ``data`` [N, D] given standardised features
+    [N, F]: for agent n and component k, ``logits_nk = log π_k + f_n · A[:, k]``,
+    ``mean_nkd = μ_kd + σ_kd (f_n · B[:, k, d])``, ``log σ_nkd = log σ_kd + f_n · C[:, k, d]``,
+    ``x_n | z_n = k ~ Normal(mean_nk, σ_nk)`` (diagonal). The mean residual is in units of the base
+    standard deviation, so one prior scale means the same for every dimension. With all weights
+    zero it is exactly its base mixture.
 
     Sample sites (under the ``name`` scope): ``logit_weights`` [F, K], ``mean_weights`` [F, K, D],
     ``log_std_weights`` [F, K, D], and per trajectory ``component`` (enumerated) and ``obs``.
@@ -196,7 +114,7 @@ class ConditionalGMM:
             cov = jnp.diagonal(cov, axis1=-2, axis2=-1)
         elif cov.shape != (k, d):
             raise ValueError(f"base.covariances must be [{k}, {d}] or [{k}, {d}, {d}], got shape {cov.shape}")
-        if _is_concrete(cov) and not (np.all(np.isfinite(np.asarray(means))) and np.all(np.asarray(cov) > 0)):
+        if is_concrete(cov) and not (np.all(np.isfinite(np.asarray(means))) and np.all(np.asarray(cov) > 0)):
             raise ValueError("base: means must be finite and variances positive")
         if not (isinstance(self.num_features, int | np.integer) and self.num_features >= 1):
             raise ValueError(f"num_features must be a positive integer, got {self.num_features!r}")
@@ -273,9 +191,9 @@ class ConditionalGMM:
                 raise ValueError(f"{name}: features have {n} rows but data has {data.shape[0]}")
         if mask is not None and jnp.shape(mask) != (n,):
             raise ValueError(f"{name}: mask must be [{n}], got shape {jnp.shape(mask)}")
-        rows = np.ones(n, bool) if mask is None or not _is_concrete(mask) else np.asarray(mask, bool)
+        rows = np.ones(n, bool) if mask is None or not is_concrete(mask) else np.asarray(mask, bool)
         for arg, value in (("features", features), ("data", data)):
-            if value is not None and _is_concrete(value):
+            if value is not None and is_concrete(value):
                 bad = ~np.isfinite(np.asarray(value)[rows]).all(1)
                 if bad.any():
                     i = int(np.flatnonzero(rows)[np.flatnonzero(bad)[0]])

@@ -1,21 +1,7 @@
-"""Gaussian mixtures over future trajectories: the GMM and the conditional GMM (the paper's baselines).
-
-Each trajectory is one flat vector ``x = [p_1, ..., p_H]`` (the agent's future positions, optionally
-with velocities, in its own frame at the first step: :func:`flatten_future`), so a component is
-a Gaussian over whole futures and the mixture captures discrete intents (straight, turn, stop).
-
-- :class:`GMM`: weights ~ Dirichlet, components ~ Normal-Wishart (full covariance) or Normal-Gamma
-  per dimension (diagonal), component index an enumerable discrete site. Conjugate, so the CAVI
-  guide (:mod:`navsds.inference.guides.gmm`) is closed form.
-- :class:`~navsds.models.conditional.ConditionalGMM` (cGMM, in :mod:`navsds.models.conditional`): a
-  fitted GMM whose logits, means and log standard deviations are shifted by linear functions of the
-  agent's initial state; the linear weights are sample sites with
-  Normal priors, so SVI with AutoDelta is the paper's gradient descent and other guides give
-  uncertainty over the weights.
-
-Both give the same predictive format, :class:`~navsds.models.predictive.TrajectoryMixture`: per future
-step, a Gaussian mixture over the position.
-"""
+"""Gaussian mixtures over whole future trajectories, the paper's GMM baseline: each trajectory is one
+flat vector of future positions in its own frame (:func:`flatten_future`), a component a Gaussian
+over whole futures (discrete intents: straight, turn, stop), conjugate priors so the CAVI guide is
+closed form. The model, its priors and sites: :doc:`/models/mixtures`."""
 
 from __future__ import annotations
 
@@ -29,7 +15,7 @@ import numpyro
 import numpyro.distributions as dist
 from numpyro import handlers
 
-from navsds.models.predictive import TrajectoryMixture
+from navsds.models.trajectory_mixture import TrajectoryMixture
 
 Covariance = Literal["full", "diag"]
 
@@ -59,12 +45,10 @@ class GMMPrior(NamedTuple):
 
 
 #: Defaults of :func:`empirical_prior` per covariance type: (pseudo-observations, fraction of the data
-#: covariance that is the prior mean of a component covariance). Chosen on held-out log-likelihood of
-#: synthetic vehicle futures (90 x 2 values, K = 10; bench/mixtures.py data: 300 train / 100 test).
-#: Full covariance needs a firm prior (D^2 / 2 parameters per component from ~30 trajectories): held
-#: out 675 nats at (10, 1), -28 at (1, 1), -710 for sklearn's maximum likelihood. A diagonal one
-#: needs only a floor, like sklearn's reg_covar: held out 130 nats at (1, 1e-6), 63 at (1, 1e-4),
-#: sklearn 76.
+#: covariance that is the prior mean of a component covariance), chosen on held-out log-likelihood of
+#: synthetic vehicle futures (bench/README.md). Full covariance needs a firm prior (D^2 / 2 parameters
+#: per component from a few tens of trajectories); a diagonal one needs only a floor, like sklearn's
+#: reg_covar.
 PRIOR_DEFAULTS: dict[str, tuple[float, float]] = {"full": (10.0, 1.0), "diag": (1.0, 1e-6)}
 
 

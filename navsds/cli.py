@@ -15,6 +15,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from navsds.datasets.errors import DataError
+from navsds.datasets.ethucy import SCENES as ETHUCY_SCENES
 from navsds.datasets.sources import FORMATS, iter_scenes
 from navsds.datasets.summary import format_summary, summarize
 from navsds.datasets.synthetic import generate_scene
@@ -131,7 +132,7 @@ def _ethucy(args: argparse.Namespace) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from navsds.evaluation.experiments.ethucy import ETHUCYConfig, run_ethucy
+    from navsds.evaluation.experiments.ethucy_benchmark import ETHUCYConfig, run_ethucy
 
     overrides = {"seed": args.seed}
     if args.scenes:
@@ -364,7 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
     ethucy.add_argument(
         "--scenes",
         nargs="+",
-        choices=("eth", "hotel", "univ", "zara1", "zara2"),
+        choices=ETHUCY_SCENES,
         help="held-out scenes to run (default all five)",
     )
     ethucy.add_argument(

@@ -1,29 +1,9 @@
-"""The paper's Table 1: GMM, cGMM and rSLDS variants predicting vehicle and pedestrian futures.
+"""The paper's Table 1: GMM, cGMM and rSLDS variants predicting vehicle and pedestrian futures, every
+model scored by the same metrics on its own horizon (``paper``) and on the steps all of them predict
+(``common``). The protocol, the models and the files written: :doc:`/evaluation`, "Table 1".
 
-Protocol (Wei et al. 2024, section 5): per agent type, the tracks valid over the first ``steps``
-(91 = 9.1 s at 10 Hz) steps, a seeded 0.7 / 0.3 train / test split (or train on one set of scenes
-and test on another), every track in its own frame at the first step. Models:
-
-=============  =================================================================================
-GMM            mixture over whole futures (steps 1..90), K components, no conditioning
-cGMM           the GMM whose weights / means / log-stds shift with the initial pose (ego frame)
-rSLDS-ro       recurrent-only rSLDS (z_t from x_{t-1} alone), context 1 step
-rSLDS          recurrent rSLDS, context 1 step
-rSLDS-c10      the same fitted rSLDS, conditioned on the first 10 steps, predicting steps 10..90
-rSLDS-c50      conditioned on the first 50 steps, predicting steps 50..90
-=============  =================================================================================
-
-Sample-based models are summarised per step by a mixture fitted to 300 sampled futures (the
-paper's protocol), then every model is scored by the same metrics (:mod:`navsds.evaluation.metrics`).
-
-Horizons: a longer context leaves a shorter (and easier) horizon, and the paper compares every
-model on its own horizon. ``horizon="paper"`` reproduces that; ``horizon="common"`` scores every
-model on the steps all of them predict (``common_start..steps-1``), so the columns compare fairly.
-
-The run writes, as it goes (an interrupted run keeps every finished model): ``table1.csv`` (long
-form), ``table1.md``, and per agent type ``ade_by_step_<type>.png``, ``calibration_<type>.png`` and
-``fans_<type>.png``.
-"""
+Deprecated here, kept for one release: ``split_agents``, ``trajectory_set`` and ``AgentSplit`` (now
+in :mod:`navsds.evaluation.trajectory_splits`)."""
 
 from __future__ import annotations
 
@@ -39,7 +19,6 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from navsds.datasets.selection import egocentric_selection, select_trajectories, train_test_split
 from navsds.datasets.types import Scene
 from navsds.evaluation.experiments.outputs import write_csv, write_text
 from navsds.evaluation.metrics import (
@@ -54,10 +33,9 @@ from navsds.evaluation.predictors import (
     GMMPredictor,
     Prediction,
     SLDSPredictor,
-    TrajectorySet,
 )
-from navsds.models.conditional import ego_frames, initial_state_features
-from navsds.models.predictive import TrajectoryMixture
+from navsds.evaluation.trajectory_splits import AgentSplit, SplitConfig, split_agents, trajectory_set
+from navsds.models.trajectory_mixture import TrajectoryMixture
 
 log = logging.getLogger(__name__)
 
@@ -70,8 +48,9 @@ CSV_COLUMNS = ("agent_type", "model", "metric", "horizon", "value", "n_train", "
 
 
 @dataclass(frozen=True)
-class Table1Config:
-    """Sizes and iteration counts of a Table 1 run (defaults: the paper's K = 10 and 300 samples).
+class Table1Config(SplitConfig):
+    """Sizes and iteration counts of a Table 1 run (defaults: the paper's K = 10 and 300 samples);
+    the data fields are :class:`~navsds.evaluation.trajectory_splits.SplitConfig`'s.
 
     Attributes:
         steps: track length (91 = 9.1 s at 10 Hz).
@@ -88,11 +67,7 @@ class Table1Config:
             calibration curve (:func:`~navsds.evaluation.metrics.hdr_mass`).
     """
 
-    steps: int = 91
     dt: float = 0.1
-    train_fraction: float = 0.7
-    seed: int = 0
-    vehicles: Literal["all", "ego"] = "all"
     num_components: int = 10
     num_states: int = 10
     gmm_sweeps: int = 60
@@ -130,6 +105,7 @@ class Table1Config:
         return cls(**base)
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         unknown = set(self.models) - set(MODELS)
         if unknown:
             raise ValueError(f"models: unknown {sorted(unknown)}; choose from {MODELS}")
@@ -147,14 +123,6 @@ class Table1Config:
         return {"rSLDS-c10": self.contexts[0], "rSLDS-c50": self.contexts[1]}.get(model, 1)
 
 
-class AgentSplit(NamedTuple):
-    """Train and test tracks of one agent type, with the selection's counts."""
-
-    train: TrajectorySet
-    test: TrajectorySet
-    counts: dict[str, int]
-
-
 def _check_dt(scenes: Sequence[Scene], dt: float) -> None:
     for scene in scenes:
         if abs(scene.tracks.dt - dt) > 1e-6:
@@ -162,30 +130,6 @@ def _check_dt(scenes: Sequence[Scene], dt: float) -> None:
                 f"scene {scene.id!r} ({scene.source}): time step {scene.tracks.dt} s, Table 1 needs "
                 f"{dt} s (resample it, or choose other data)"
             )
-
-
-def trajectory_set(scenes: Sequence[Scene], category: str, config: Table1Config) -> tuple[TrajectorySet, dict]:
-    """Every fully valid track of ``category`` in its own frame at step 0, with the cGMM features
-    (the initial pose in its scene's ego frame)."""
-    sel = select_trajectories(scenes, category, steps=config.steps, vehicles=config.vehicles)
-    tracks, _ = egocentric_selection(sel)
-    features = initial_state_features(sel.tracks, ego_frames(scenes, sel))
-    return TrajectorySet(tracks.positions, tracks.velocities, features), dict(sel.counts)
-
-
-def split_agents(
-    scenes: Sequence[Scene], category: str, config: Table1Config, test_scenes: Sequence[Scene] | None = None
-) -> AgentSplit:
-    """The seeded train / test split of one agent type (or all of ``scenes`` against ``test_scenes``)."""
-    data, counts = trajectory_set(scenes, category, config)
-    if test_scenes is None:
-        train, test = train_test_split(data.num_agents, config.train_fraction, config.seed)
-        if len(train) == 0 or len(test) == 0:
-            raise ValueError(f"{category}: {data.num_agents} tracks are too few to split into train and test")
-        return AgentSplit(data.subset(train), data.subset(test), counts)
-    test_data, test_counts = trajectory_set(test_scenes, category, config)
-    counts.update({f"test_{k}": v for k, v in test_counts.items()})
-    return AgentSplit(data, test_data, counts)
 
 
 def _predictor(name: str, config: Table1Config) -> Any:
@@ -365,7 +309,8 @@ def run_table1(
     on_model: Callable[[str, str], None] | None = None,
 ) -> Table1Result:
     """Fit and score every model of ``config.models`` for every agent type; write the outputs to
-    ``out_dir`` as each model finishes (see the module docstring).
+    ``out_dir`` as each model finishes: ``table1.csv`` (long form), ``table1.md`` and per agent type
+    ``ade_by_step_<type>.png``, ``calibration_<type>.png`` and ``fans_<type>.png``.
 
     Args:
         scenes: training scenes (and test scenes, split by the seed, when ``test_scenes`` is None).
@@ -445,3 +390,22 @@ def subset_prediction(prediction: Prediction, index: slice | np.ndarray) -> Pred
     mix = TrajectoryMixture(*(v[index] for v in prediction.mixture))
     samples = None if prediction.samples is None else prediction.samples[index]
     return Prediction(mix, prediction.first_step, samples, prediction.step_mixtures)
+
+
+__all__ = [
+    "AGENT_TYPES",
+    "CSV_COLUMNS",
+    "METRICS",
+    "MODELS",
+    "AgentSplit",
+    "ModelResult",
+    "Table1Config",
+    "Table1Result",
+    "format_markdown",
+    "padded_prediction",
+    "run_table1",
+    "score",
+    "split_agents",
+    "subset_prediction",
+    "trajectory_set",
+]

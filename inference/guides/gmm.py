@@ -1,18 +1,7 @@
-"""Closed-form variational Bayes (CAVI) and MAP-EM for :class:`~navsds.models.mixtures.GMM`.
-
-Variational family (mean field over the model's sites):
-``q(weights) = Dirichlet(α)``, ``q(μ_k, Λ_k) = N(μ_k | m_k, (β_k Λ_k)^-1) Wishart(Λ_k | ν_k, W_k)``
-(per-dimension Normal-Gamma for the diagonal model), ``q(component_n) = Categorical(r_n)``.
-A sweep is the M-like step (all parameter factors from the responsibilities) then the E-like step
-(responsibilities from the parameter factors); each maximises the ELBO in its block, so the ELBO
-never decreases. Everything is in log space; the Wishart factors are kept as the Cholesky factor of
-``W_k^-1 = W_0^-1 + scatter``, which the prior keeps positive definite — no jitter.
-
-``point_estimate=True`` gives MAP-EM, the zero-temperature limit: the parameter factors collapse to
-their modes, responsibilities stay soft, and the objective is the log joint
-``log p(data, θ)`` with components summed out — what numpyro's TraceEnum_ELBO returns for an
-AutoDelta guide at θ.
-"""
+"""Closed-form variational Bayes (CAVI) and MAP-EM for :class:`~navsds.models.mixtures.GMM`: a
+mean-field guide over the model's sites whose every block update maximises the ELBO (so it never
+decreases), in log space with Cholesky factors and no jitter; ``point_estimate=True`` is MAP-EM.
+The family and the updates: :doc:`/models/mixtures`."""
 
 from __future__ import annotations
 

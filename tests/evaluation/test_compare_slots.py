@@ -196,7 +196,7 @@ def test_psis_on_a_piecewise_constant_log_likelihood_is_a_note_not_a_crash():
     draws = np.random.default_rng(0).normal(size=(2, 200))
     dt = az.from_dict({"posterior": {"x": draws}, "log_likelihood": {"obs": ll}})
     res = compare.AlgorithmResult("nuts", "nuts", 0)
-    assert compare._psis(res, "elpd_loo", lambda: az.loo(dt, var_name="obs")) is None
+    assert compare.scoring.psis_or_note(res, "elpd_loo", lambda: az.loo(dt, var_name="obs")) is None
     assert res.notes and "no elpd_loo" in res.notes[0] and "arviz" in res.notes[0]
 
 

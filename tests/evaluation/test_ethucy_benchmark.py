@@ -10,17 +10,18 @@ import numpy as np
 import pytest
 
 from navsds.datasets.ethucy import leave_one_out
-from navsds.evaluation.experiments import ethucy
-from navsds.evaluation.experiments.ethucy import (
+from navsds.datasets.transforms import to_frame
+from navsds.evaluation.experiments import ethucy_benchmark
+from navsds.evaluation.experiments.ethucy_benchmark import (
     CSV_COLUMNS,
     ETHUCYConfig,
     average_rows,
     run_ethucy,
-    to_window_frame,
     window_frames,
     window_set,
 )
-from navsds.evaluation.predictors import ConstantVelocityPredictor, TrajectorySet, most_likely
+from navsds.evaluation.predictors import ConstantVelocityPredictor, most_likely
+from navsds.evaluation.trajectory_splits import TrajectorySet
 
 
 @pytest.fixture(scope="module")
@@ -32,15 +33,15 @@ def test_a_window_frame_puts_the_last_observation_at_the_origin_heading_along_x(
     t = np.arange(20.0)
     heading = 0.7
     track = np.stack([3.0 + t * np.cos(heading), -2.0 + t * np.sin(heading)], -1)[None]
-    origin, yaw = window_frames(track, 8)
-    np.testing.assert_allclose(origin[0], track[0, 7])
-    np.testing.assert_allclose(yaw[0], heading)
-    local = to_window_frame(track, origin, yaw)
+    frames = window_frames(track, 8)
+    np.testing.assert_allclose(frames.origin[0], track[0, 7])
+    np.testing.assert_allclose(frames.yaw[0], heading)
+    local = to_frame(track, frames)
     np.testing.assert_allclose(local[0, 7], 0.0, atol=1e-12)
     np.testing.assert_allclose(local[0, :, 1], 0.0, atol=1e-12)
     np.testing.assert_allclose(local[0, 19, 0], 12.0)
     standing = np.repeat(track[:, :1], 20, axis=1)
-    assert window_frames(standing, 8)[1][0] == 0.0  # no direction: unrotated, no NaN
+    assert window_frames(standing, 8).yaw[0] == 0.0  # no direction: unrotated, no NaN
 
 
 def test_constant_velocity_is_exact_on_straight_lines_and_fits_its_spread():
@@ -123,7 +124,7 @@ def test_the_training_subsample_is_seeded_and_of_the_asked_size(eth_ucy, tmp_pat
             seen.append(train.positions)
             return super().fit(train, rng_key)
 
-    monkeypatch.setattr(ethucy, "ConstantVelocityPredictor", Recording)
+    monkeypatch.setattr(ethucy_benchmark, "ConstantVelocityPredictor", Recording)
     for seed in (0, 0, 1):
         run_ethucy(
             eth_ucy,

@@ -22,7 +22,7 @@ from navsds.evaluation.metrics import (
     negative_log_likelihood,
     normalized_calibration_error,
 )
-from navsds.models.predictive import TrajectoryMixture
+from navsds.models.trajectory_mixture import TrajectoryMixture
 
 KEY = jax.random.key(0)
 # Mixture tests share one shape (and the calibration tests another), so the Monte Carlo HDR estimator

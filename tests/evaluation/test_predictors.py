@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from navsds.evaluation.predictors import Prediction, most_likely
-from navsds.models.predictive import TrajectoryMixture, mixture_mode
+from navsds.models.trajectory_mixture import TrajectoryMixture, mixture_mode
 
 
 def _two_component_mixture():

@@ -1,5 +1,6 @@
-"""The Table 1 runner: the protocol (selection, split, horizons), the output files and their format,
-and that an interrupted run keeps what it finished."""
+"""The Table 1 runner: the protocol (horizons, padding; the selection and split are
+tests/evaluation/test_trajectory_splits.py), the output files and their format, and that an
+interrupted run keeps what it finished."""
 
 from __future__ import annotations
 
@@ -19,9 +20,9 @@ from navsds.evaluation.experiments.table1 import (
     Table1Config,
     padded_prediction,
     run_table1,
-    split_agents,
 )
 from navsds.evaluation.predictors import GMMPredictor
+from navsds.evaluation.trajectory_splits import split_agents
 
 
 @pytest.fixture(scope="module")
@@ -45,26 +46,6 @@ def quick_run(scenes, tmp_path_factory):
 def read_csv(path):
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
-
-
-def test_the_split_is_seeded_and_seventy_thirty(scenes):
-    config = Table1Config()
-    a = split_agents(scenes, "pedestrian", config)
-    b = split_agents(scenes, "pedestrian", config)
-    n = a.train.num_agents + a.test.num_agents
-    assert n == a.counts["kept"]
-    assert a.train.num_agents == round(0.7 * n)
-    np.testing.assert_array_equal(a.test.positions, b.test.positions)
-    # every track in its own frame at the first step: it starts at the origin
-    np.testing.assert_allclose(a.train.positions[:, 0], 0.0, atol=1e-9)
-    other = split_agents(scenes, "pedestrian", Table1Config(seed=1))
-    assert not np.array_equal(other.test.positions, a.test.positions)
-
-
-def test_a_separate_test_set_is_used_whole(scenes):
-    split = split_agents(scenes[:5], "vehicle", Table1Config(), test_scenes=scenes[5:])
-    assert split.train.num_agents == split.counts["kept"]
-    assert split.test.num_agents == split.counts["test_kept"]
 
 
 def test_every_context_is_padded_to_one_horizon_with_the_predicted_steps_marked(scenes):

@@ -1,6 +1,6 @@
 """The conditional GMM (cGMM): it is its base GMM at zero weights, it learns an intent probability
 that depends on the initial state (right sign, right size, better held-out likelihood), its
-predictive is per agent, its features are the pose in a shared frame, and bad input is a clear error."""
+predictive is per agent, and bad input is a clear error. (Its features: tests/datasets/test_pose_features.py.)"""
 
 import jax
 import jax.numpy as jnp
@@ -11,18 +11,15 @@ import pytest
 from numpyro import handlers
 from numpyro.infer import TraceEnum_ELBO
 
+from navsds.datasets.pose_features import ego_frames, initial_state_features
 from navsds.datasets.selection import egocentric_selection, select_trajectories, train_test_split
 from navsds.datasets.synthetic import generate_scenes
-from navsds.datasets.transforms import Frames
-from navsds.datasets.types import make_tracks
 from navsds.inference.cavi import CAVI
 from navsds.inference.guides.conditional_gmm import fit_svi, sample_weights
 from navsds.inference.guides.gmm import GMMGuide
 from navsds.models.conditional import (
     ConditionalGMM,
     LinearWeights,
-    ego_frames,
-    initial_state_features,
     standardise,
 )
 from navsds.models.mixtures import (
@@ -33,7 +30,7 @@ from navsds.models.mixtures import (
     mixture_log_likelihood,
     step_mixture,
 )
-from navsds.models.predictive import mixture_log_prob
+from navsds.models.trajectory_mixture import mixture_log_prob
 
 #: True logistic slope of the turn probability in the intent feature: P(turn | f) = sigmoid(SLOPE f).
 SLOPE = 2.0
@@ -236,33 +233,6 @@ def test_on_synthetic_scenes_the_pose_in_the_ego_frame_lifts_the_held_out_likeli
     gmm_ll = float(jnp.mean(mixture_log_likelihood(base, x[test])))
     cgmm_ll = float(jnp.mean(mixture_log_likelihood(model.params(fit.weights, jnp.asarray(z_test)), x[test])))
     assert cgmm_ll > gmm_ll + 100.0, (gmm_ll, cgmm_ll)
-
-
-def test_initial_state_features_are_the_pose_in_the_shared_frame():
-    # ego at (10, 5) heading north; agent 1 two metres ahead of it, driving the other way at 3 m/s
-    positions = np.array([[[10.0, 5.0], [10.0, 6.0]], [[10.0, 7.0], [10.0, 6.7]]])
-    velocities = np.array([[[0.0, 1.0], [0.0, 1.0]], [[0.0, -3.0], [0.0, -3.0]]])
-    tracks = make_tracks(source="test", record=0, positions=positions, valid=np.ones((2, 2), bool),
-                         types=["vehicle", "vehicle"], ids=["ego", "other"], dt=0.1, velocities=velocities,
-                         headings=np.array([[np.pi / 2] * 2, [-np.pi / 2] * 2]), ego_index=0)
-    frames = Frames(origin=np.repeat([[10.0, 5.0]], 2, 0), yaw=np.full(2, np.pi / 2))
-    feats = initial_state_features(tracks, frames)
-    np.testing.assert_allclose(feats[0], [0.0, 0.0, 1.0, 0.0, 1.0], atol=1e-12)
-    # heading pi in the frame: (cos, sin) = (-1, 0) whichever side of the wrap the angle lands on
-    np.testing.assert_allclose(feats[1], [2.0, 0.0, -1.0, 0.0, 3.0], atol=1e-12)
-    with pytest.raises(ValueError, match="frames"):
-        initial_state_features(tracks, Frames(origin=np.zeros((1, 2)), yaw=np.zeros(1)))
-
-
-def test_ego_frames_put_each_ego_at_the_origin():
-    scenes = generate_scenes(3, seed=0)
-    sel = select_trajectories(scenes, "vehicle")
-    feats = initial_state_features(sel.tracks, ego_frames(scenes, sel))
-    is_ego = sel.tracks.ids.astype(str) == "ego"
-    assert is_ego.sum() == 3
-    np.testing.assert_allclose(feats[is_ego, :4], np.tile([0.0, 0.0, 1.0, 0.0], (3, 1)), atol=1e-9)
-    with pytest.raises(ValueError, match="not among the scenes"):
-        ego_frames(scenes[:1], sel)
 
 
 def test_standardise_uses_the_train_statistics():

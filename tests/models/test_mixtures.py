@@ -14,7 +14,7 @@ from navsds.models.mixtures import (
     mixture_log_likelihood,
     step_mixture,
 )
-from navsds.models.predictive import mixture_log_prob
+from navsds.models.trajectory_mixture import mixture_log_prob
 
 
 def test_flatten_future_drops_the_origin_step_and_interleaves_features():

@@ -1,36 +1,8 @@
-"""Sampled futures -> per-step Gaussian-mixture summary (the paper's predictive protocol).
-
-A sampling-based predictor (the (r)SLDS) gives S sampled futures per agent. The paper scores it like
-the mixture models: at every future step, a K-component full-covariance Gaussian mixture is fitted
-to the S sampled positions, and the metrics (:mod:`navsds.evaluation.metrics`) read that mixture.
-
-:func:`summarise_samples` fits all agents x steps at once with our own fitter, MAP-EM of
-:class:`~navsds.inference.guides.gmm.GMMGuide` (``point_estimate=True``: its k-means++ / Lloyd start,
-then ``num_iters`` of its sweeps, spelled out for 2-D points: ``_planar_em``), vmapped over the
-steps of an agent and mapped over chunks of agents (``lax.map``), so memory is bounded by the chunk
-and the whole call is one compiled function per input shape.
-
-The prior of each (agent, step) fit (:func:`cloud_prior`) is weak and scaled to that step's sample
-cloud, and carries a floor in metres, ``min_std`` (default :data:`MIN_STD` = 1 cm):
-
-- component means ~ around the cloud mean with ``kappa = 1e-2`` pseudo-observations;
-- component covariances: Wishart worth ``prior_counts`` (default 1) observations whose prior mean
-  is ``c Σ_cloud + min_std² I`` with ``c`` = :data:`COVARIANCE_FRACTION` = 0.01 (a component's spread
-  is at least a few percent of the cloud's unless it holds many samples; larger fractions, such as
-  1 / K, pull well-separated tight components towards the whole cloud's spread by several standard
-  errors at 100 samples per component);
-- weights: Dirichlet(1), so the MAP weights are the soft counts over S (an unused component gets
-  weight exactly 0).
-
-So a component holding n of the samples has the MAP covariance
-``(scatter_k + prior_counts (c Σ_cloud + min_std² I)) / (n + prior_counts + 1)``, which is positive
-definite even when every sample is identical or there are fewer distinct points than K. Finally
-``min_std² I`` is added to every returned covariance (as sklearn's ``reg_covar`` does), so every
-component has a standard deviation of at least ``min_std`` metres in every direction; 1 cm is
-negligible next to the spread of any sampled predictor's cloud beyond its first steps, and only
-matters for clouds that are (near) points. Each cloud is fitted about its own mean (shifted back
-afterwards), so coordinates far from the origin lose no precision in float32.
-"""
+"""Sampled futures -> per-step Gaussian-mixture summary (the paper's predictive protocol): at every
+future step, a K-component full-covariance mixture fitted by MAP-EM to an agent's S sampled
+positions, under a weak prior scaled to that step's sample cloud with a floor of ``min_std`` metres,
+so the sampled rSLDS is scored like the mixture models. The prior, the floor and the chunking are
+set out in :doc:`/evaluation` ("From samples to mixtures")."""
 
 from __future__ import annotations
 
@@ -42,7 +14,9 @@ import numpy as np
 
 from navsds.inference.guides.gmm import GMMGuide
 from navsds.models.mixtures import GMM, GMMPrior, empirical_prior
-from navsds.models.predictive import TrajectoryMixture
+from navsds.models.trajectory_mixture import TrajectoryMixture
+from navsds.numerics.constants import LOG_2PI
+from navsds.numerics.tracing import is_concrete
 
 #: Default covariance floor of the summaries, in metres (standard deviation): 1 cm.
 MIN_STD = 0.01
@@ -50,18 +24,19 @@ MIN_STD = 0.01
 #: Prior mean of a component covariance, as a fraction of the step's sample covariance (plus the floor).
 COVARIANCE_FRACTION = 0.01
 
-#: Elements (agents x steps x samples x components) fitted at once when ``chunk_size`` is None. XLA's
-#: memory analysis of the compiled summary gives about 50 bytes of working memory per element in
-#: float64, so a chunk needs about 125 MB (1000 agents x 80 steps x 300 samples x K = 10 runs in
-#: chunks of 10 agents: 0.12 GB of temporaries beside the 0.38 GB input). Larger chunks ran no faster
-#: on 2 CPU cores.
+#: Elements (agents x steps x samples x components) fitted at once when ``chunk_size`` is None: it
+#: bounds the working memory of a call (XLA's memory analysis: tens of bytes per element in float64),
+#: and larger chunks run no faster on CPU (bench/README.md).
 CHUNK_ELEMENTS = 2_500_000
 
 
 def cloud_prior(
     points: jax.Array, num_components: int, min_std: float = MIN_STD, prior_counts: float = 1.0
 ) -> GMMPrior:
-    """The weak, data-scaled prior of one step's fit (see the module docstring): ``points`` [S, 2]."""
+    """The weak, data-scaled prior of one step's fit to ``points`` [S, 2] (metres): component means
+    around the cloud mean (``kappa`` 1e-2), covariances Wishart worth ``prior_counts`` observations
+    with prior mean :data:`COVARIANCE_FRACTION` times the cloud's covariance plus ``min_std² I``,
+    Dirichlet(1) weights (:doc:`/evaluation`)."""
     prior = empirical_prior(
         points, num_components, "full", pseudo_counts=prior_counts, covariance_fraction=COVARIANCE_FRACTION
     )
@@ -107,7 +82,7 @@ def _planar_em(
         det = caa * cbb - cab**2
         dx, dy = px - mx, py - my
         maha = (cbb * dx * dx - 2.0 * cab * dx * dy + caa * dy * dy) / det
-        log_rho = log_w - jnp.log(2.0 * jnp.pi) - 0.5 * jnp.log(det) - 0.5 * maha
+        log_rho = log_w - LOG_2PI - 0.5 * jnp.log(det) - 0.5 * maha
         return log_rho - jax.nn.logsumexp(log_rho, axis=1, keepdims=True)
 
     def sweep(_, carry):
@@ -173,16 +148,12 @@ def _summarise(
     return TrajectoryMixture(weights=weights, means=means, covariances=covs)
 
 
-def _is_concrete(*xs) -> bool:
-    return not any(isinstance(x, jax.core.Tracer) for x in xs)
-
-
 def _check_samples(samples: jax.Array, name: str = "samples") -> None:
     if samples.ndim != 4 or samples.shape[-1] != 2:
         raise ValueError(f"{name} must be [agents, samples, steps, 2], got shape {tuple(samples.shape)}")
     if 0 in samples.shape:
         raise ValueError(f"{name} is empty: shape {tuple(samples.shape)}")
-    if _is_concrete(samples):
+    if is_concrete(samples):
         bad = ~np.isfinite(np.asarray(samples))
         if bad.any():
             agent, sample, step, _ = np.argwhere(bad)[0]
@@ -210,8 +181,8 @@ def summarise_samples(
         num_components: K (at most S).
         num_iters: EM sweeps after the k-means start.
         chunk_size: agents fitted at once (all their steps vmapped); None picks
-            :func:`default_chunk_size` (about 1 GB of working memory).
-        min_std: covariance floor, metres (see the module docstring).
+            :func:`default_chunk_size` (:data:`CHUNK_ELEMENTS` elements at once).
+        min_std: covariance floor, metres (added to every returned covariance as ``min_std² I``).
         prior_counts: pseudo-observations of the covariance prior.
 
     Returns:

@@ -9,6 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpyro.distributions as dist
 
+from navsds.numerics.small_linalg import inv2
+
 
 class TrajectoryMixture(NamedTuple):
     """Per-step Gaussian mixtures over 2-D positions, for a batch of agents.
@@ -39,8 +41,6 @@ def mixture_mode(mixture: TrajectoryMixture, iterations: int = 30) -> jax.Array:
     stationary points of the density), ``iterations`` steps, then the highest density among the end
     points and the starting means, so the answer is never less likely than the best component mean.
     A single Gaussian's mode is its mean. Closed-form 2 x 2 inverses: batches of tiny matrices."""
-    from navsds.numerics.small_linalg import inv2
-
     w, mu, cov = mixture.weights, mixture.means, mixture.covariances
     prec, det = inv2(cov)  # [..., H, K, 2, 2], [..., H, K]
     log_w = jnp.where(w > 0, jnp.log(jnp.where(w > 0, w, 1.0)) - 0.5 * jnp.log(det), -jnp.inf)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from navsds.evaluation.metrics import negative_log_likelihood
-from navsds.evaluation.predictive import MIN_STD, _summarise, single_gaussian, summarise_samples
+from navsds.evaluation.summaries import MIN_STD, _summarise, single_gaussian, summarise_samples
 
 A, S, H = 2, 400, 3
 KEY = jax.random.key(0)
@@ -162,7 +162,7 @@ def test_bad_input_raises():
 
 def test_the_planar_sweeps_are_the_guides_map_em_sweeps():
     # _planar_em spells out GMMGuide's MAP-EM for 2-D points; from the same start both must agree
-    from navsds.evaluation.predictive import _planar_em, cloud_prior
+    from navsds.evaluation.summaries import _planar_em, cloud_prior
     from navsds.inference.guides.gmm import GMMGuide
     from navsds.models.mixtures import GMM
 

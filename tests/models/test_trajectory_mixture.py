@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.stats import multivariate_normal
 
-from navsds.models.predictive import TrajectoryMixture, mixture_log_prob, mixture_mode
+from navsds.models.trajectory_mixture import TrajectoryMixture, mixture_log_prob, mixture_mode
 
 
 def _mixture(weights, means, covs):

@@ -1,6 +1,6 @@
-"""The inference comparison (navsds.evaluation.compare): every algorithm reaches a known conjugate
-posterior, CAVI and SVI are scored by one ELBO definition, the table and the files are complete,
-bad names fail clearly.
+"""The inference comparison run end to end (navsds.evaluation.compare: runner, fitting, scoring,
+reports): every algorithm reaches a known conjugate posterior, CAVI and SVI are scored by one ELBO
+definition, the table and the files are complete.
 
 One module-scoped run of every GMM algorithm on a K = 1 Normal-Gamma model (the exact posterior is
 closed form) serves most tests; it is small (60 points, 2-D) because the cost is compilation (XLA
@@ -8,31 +8,19 @@ compiles every algorithm's fit and scores: about a minute of the module's time).
 
 import csv
 import math
-from functools import partial
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
-from numpyro import handlers
-from numpyro.infer import Trace_ELBO
 
 from navsds.evaluation.compare import (
-    ALGORITHMS,
     AlgorithmSpec,
-    collapsed_model,
-    enumerated_log_joint,
     format_markdown,
-    gmm_spec,
-    monte_carlo_neg_elbo,
     run_comparison,
     write_outputs,
 )
-from navsds.inference.cavi import CAVI
-from navsds.inference.guides.gmm import GMMGuide
-from navsds.inference.svi import auto_guide
-from navsds.models.mixtures import GMM, GMMPrior, empirical_prior
+from navsds.models.mixtures import GMMPrior
 
 pytestmark = pytest.mark.slow
 
@@ -120,19 +108,6 @@ def test_every_algorithm_reaches_the_conjugate_posterior(conjugate):
         np.testing.assert_allclose(lam.mean(0), post["prec"], rtol=0.15, err_msg=row.algorithm)
 
 
-def test_cavi_closed_form_elbo_equals_numpyro_monte_carlo_on_a_fixed_state():
-    # a state away from the optimum (random responsibilities), where the Monte Carlo has variance
-    x = two_clusters(60, 2)
-    model = GMM(empirical_prior(x, 2, "diag"), "diag")
-    guide = GMMGuide(model, kmeans_iters=0)
-    state = jax.jit(guide.init)(jax.random.PRNGKey(0), x)
-    state = state._replace(log_resp=jax.nn.log_softmax(jax.random.normal(jax.random.PRNGKey(1), (60, 2)), axis=1))
-    mc, se = monte_carlo_neg_elbo(model, guide.bind(state), (x,), jax.random.PRNGKey(2), num_particles=3000)
-    closed = -float(jax.jit(guide.elbo)(state, x))
-    assert se > 0.01  # the check has teeth
-    assert abs(mc - closed) < 4 * se, (mc, closed, se)
-
-
 def test_the_table_scores_cavi_and_svi_on_the_same_elbo(conjugate):
     _, result = conjugate
     cavi, normal = result["cavi"], result["svi_normal"]
@@ -145,27 +120,6 @@ def test_the_table_scores_cavi_and_svi_on_the_same_elbo(conjugate):
     # and the importance-sampled evidence of every VI row agrees with the exact one
     for name in ("cavi", "svi_normal", "svi_lowrank"):
         assert result[name].scores["log_evidence_is"] == pytest.approx(-cavi.scores["loss_own"], abs=0.1), name
-
-
-def test_enumerated_log_joint_and_the_collapsed_model_match_map_em():
-    # the funsor path (plates unscoped) against the guide's exact log joint, with K = 1 (a size-1
-    # plate, numpyro #1448) and K = 2
-    for k, x in ((1, gaussian(50, 4)), (2, two_clusters(50, 5))):
-        model = GMM(empirical_prior(x, k, "diag"), "diag")
-        guide = GMMGuide(model, point_estimate=True)
-        state = CAVI(model, guide).run(jax.random.PRNGKey(0), 10, x, progress_bar=False).state
-        exact = float(jax.jit(guide.elbo)(state, x))
-        values = guide.site_values(state)
-        # jitted: funsor run eagerly compiles op by op
-        assert float(jax.jit(enumerated_log_joint(model))(values, (x,))) == pytest.approx(exact, rel=1e-10)
-        collapsed = collapsed_model(model, (x,), ["gmm/component"])
-        delta = auto_guide(collapsed, "delta", [], values)
-        params = {f"{name}_auto_loc": v for name, v in values.items()}
-        handlers.seed(delta, 0)(x)  # the autoguide sets itself up on a first (eager) call, outside jit
-        loss = jax.jit(partial(Trace_ELBO().loss, jax.random.PRNGKey(0)), static_argnums=(1, 2))(
-            params, collapsed, delta, x
-        )
-        assert -float(loss) == pytest.approx(exact, rel=1e-10)
 
 
 def test_table_has_a_row_per_algorithm_with_finite_numbers(conjugate):
@@ -283,42 +237,3 @@ def test_nuts_size_guard_skips_with_a_reason_and_a_task_metric_can_be_passed(tmp
     assert write_outputs(result, tmp_path)["plot"].exists()
 
 
-def test_bad_names_raise_value_error_naming_them():
-    x = two_clusters(30, 0)
-    with pytest.raises(ValueError, match="unknown model 'slds-nope'"):
-        run_comparison("slds-nope", x)
-    with pytest.raises(ValueError, match="unknown algorithm 'bogus'"):
-        run_comparison("gmm", x, algorithms=["cavi", "bogus"])
-    with pytest.raises(ValueError, match="'lbfgs'"):
-        AlgorithmSpec("x", "svi", "lbfgs")
-    with pytest.raises(ValueError, match="num_chains"):
-        run_comparison("gmm", x, num_chains=0)
-    with pytest.raises(ValueError, match="gmm: test"):
-        gmm_spec(x, jnp.zeros((5, 3)))
-    # the cGMM has no CAVI guide
-    cgmm_train = (jnp.asarray(np.random.default_rng(0).normal(size=(30, 2))), x)
-    with pytest.raises(ValueError, match=r"'cavi'.*'cgmm'"):
-        run_comparison("cgmm", cgmm_train, algorithms=["cavi"])
-    assert set(ALGORITHMS) == set(ALL)
-
-
-def test_mixture_comparison_data_flattens_the_split_futures_of_scenes():
-    from navsds.datasets.synthetic import generate_scenes
-    from navsds.evaluation.compare import mixture_comparison_data
-
-    scenes = generate_scenes(3, 0)
-    train, test, options = mixture_comparison_data(scenes, seed=0, agent_type="pedestrian", step_stride=10)
-    # 90 future positions at every 10th step: 9 positions, 18 numbers per agent
-    assert train.shape[1] == test.shape[1] == 18 and train.shape[0] > test.shape[0] > 0
-    assert options == {"num_components": 3, "covariance": "diag"}
-    (features, futures), (test_features, cgmm_test), _ = mixture_comparison_data(
-        scenes, seed=0, agent_type="pedestrian", model="cgmm"
-    )
-    np.testing.assert_array_equal(futures, train)
-    np.testing.assert_array_equal(cgmm_test, test)
-    assert features.shape[0] == train.shape[0] and test_features.shape[0] == test.shape[0]
-    np.testing.assert_allclose(np.mean(np.asarray(features), 0), 0.0, atol=1e-9)  # standardised on train
-    with pytest.raises(ValueError, match="step_stride"):
-        mixture_comparison_data(scenes, step_stride=0)
-    with pytest.raises(ValueError, match="model must be"):
-        mixture_comparison_data(scenes, model="rslds")

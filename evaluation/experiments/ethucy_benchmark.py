@@ -1,20 +1,6 @@
-"""The ETH/UCY pedestrian benchmark: 8 observed steps, 12 predicted, 2.5 Hz, leave one scene out.
-
-For each of the five scenes (eth, hotel, univ, zara1, zara2), every model is trained on the windows
-of that split's ``train`` files (or a seeded subsample of them, ``max_train_windows``) and tested on
-its ``test`` files (windows as Social-GAN cuts them,
-:func:`~navsds.datasets.ethucy.sequence_windows`). Each window is put in the frame of its last
-observed step: origin at that position, x along the last observed displacement (along the whole
-observed displacement when the last one is zero; unrotated when the pedestrian stood still).
-
-Models: ``CV`` constant velocity (:class:`~navsds.evaluation.predictors.ConstantVelocityPredictor`),
-``GMM`` over the 12 future positions, ``cGMM`` conditioned on the observed track (speed, and the
-positions 7 and 4 steps back, in the window's frame), ``rSLDS`` over (x, y, vx, vy) conditioned on the
-8 observed steps. Modes: ``single`` scores the most likely future
-(:func:`~navsds.evaluation.predictors.most_likely`), ``best20`` the best of 20 sampled futures
-(minADE_20 / minFDE_20); NLL and 90 % coverage are of the predictive mixture, the same in both modes.
-Scores per scene and their plain average over the five scenes (``avg``), as the literature reports.
-"""
+"""The ETH/UCY pedestrian benchmark: 8 observed steps, 12 predicted, 2.5 Hz, leave one scene out;
+constant velocity, GMM, cGMM and rSLDS scored on the most likely future and the best of 20, per scene
+and averaged (protocol and models: :doc:`/evaluation`, "ETH/UCY")."""
 
 from __future__ import annotations
 
@@ -30,6 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from navsds.datasets.ethucy import DT, SCENES, leave_one_out, read_source, sequence_windows
+from navsds.datasets.transforms import Frames, to_frame
 from navsds.evaluation.experiments.outputs import write_csv, write_text
 from navsds.evaluation.metrics import coverage, min_displacement, negative_log_likelihood
 from navsds.evaluation.predictors import (
@@ -38,13 +25,13 @@ from navsds.evaluation.predictors import (
     GMMPredictor,
     Prediction,
     SLDSPredictor,
-    TrajectorySet,
     most_likely,
 )
+from navsds.evaluation.trajectory_splits import TrajectorySet
 
 log = logging.getLogger(__name__)
 
-#: The benchmark's models, in table order (module docstring).
+#: The benchmark's models, in table order: constant velocity, GMM, cGMM, rSLDS.
 MODELS = ("CV", "GMM", "cGMM", "rSLDS")
 MODES = ("single", "best20")
 CSV_COLUMNS = ("scene", "model", "mode", "ADE", "FDE", "NLL", "coverage90")
@@ -132,25 +119,22 @@ class ETHUCYConfig:
             raise ValueError(f"max_train_windows must be >= 1 or None, got {self.max_train_windows}")
 
 
-def window_frames(positions: np.ndarray, obs_len: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per window [N, T, 2], the frame of the last observed step: (origin [N, 2], yaw [N])."""
+def window_frames(positions: np.ndarray, obs_len: int) -> Frames:
+    """Per window [N, T, 2] (metres), the frame of the last observed step: origin [N, 2] at that
+    position, yaw [N] along the last observed displacement (the whole observed one when the last is
+    zero; 0 when the pedestrian stood still)."""
     last = positions[:, obs_len - 1]
     step = last - positions[:, obs_len - 2]
     whole = last - positions[:, 0]
     direction = np.where((np.linalg.norm(step, axis=-1) > 1e-6)[:, None], step, whole)
     yaw = np.where(np.linalg.norm(direction, axis=-1) > 1e-6, np.arctan2(direction[:, 1], direction[:, 0]), 0.0)
-    return last, yaw
-
-
-def to_window_frame(positions: np.ndarray, origin: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-    d = positions - origin[:, None]
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+    return Frames(origin=last, yaw=yaw, step=obs_len - 1)
 
 
 def window_set(files: list[Path], obs_len: int, pred_len: int) -> TrajectorySet:
-    """Every benchmark window of ``files`` in its own frame (see the module docstring), with
-    velocities by differences (m/s) and the cGMM's features."""
+    """Every benchmark window of ``files`` (cut as Social-GAN cuts them) in its own frame
+    (:func:`window_frames`), with velocities by differences (m/s) and the cGMM's features (speed, and
+    the positions 7 and 4 steps back, in the window's frame)."""
     parts = []
     for path in files:
         for scene in read_source(path):
@@ -160,8 +144,7 @@ def window_set(files: list[Path], obs_len: int, pred_len: int) -> TrajectorySet:
     if not parts:
         raise ValueError(f"no {obs_len + pred_len}-step window in {[str(f) for f in files]}")
     raw = np.concatenate(parts)
-    origin, yaw = window_frames(raw, obs_len)
-    pos = to_window_frame(raw, origin, yaw)
+    pos = to_frame(raw, window_frames(raw, obs_len))
     vel = np.concatenate([pos[:, 1:2] - pos[:, :1], pos[:, 1:] - pos[:, :-1]], axis=1) / DT
     speed = np.linalg.norm(pos[:, obs_len - 1] - pos[:, obs_len - 2], axis=-1) / DT
     features = np.column_stack([speed, pos[:, 0], pos[:, obs_len // 2 - 1]])
