@@ -96,7 +96,7 @@ class Dynamics(Protocol):
     ``initial`` lifts a position Gaussian (the polygon prior) to the state; ``predict`` propagates
     a Gaussian belief one step; ``transition`` is the step's distribution for sampling episodes.
     A fitted rSLDS offers ``predict`` by moment-matching its modes' predictions:
-    :class:`~navsds.models.slds_dynamics.SLDSDynamics`.
+    :class:`~navsds.models.slds_slot_dynamics.SLDSSlotDynamics`.
     """
 
     state_dim: int

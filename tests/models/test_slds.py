@@ -1,5 +1,6 @@
 """SLDS models: exact forward likelihood of the observed-state ARHMM against brute-force enumeration
-and against numpyro's own enumeration of the model, padding, transition properties, bad input."""
+and against numpyro's own enumeration of the model, padding, the transitions parts' terms against
+their definition, the deprecated spellings, bad input."""
 
 import itertools
 
@@ -11,20 +12,30 @@ from numpyro import handlers
 from numpyro.contrib.funsor import config_enumerate, enum, log_density
 from numpyro.infer import Predictive
 
-from navsds.inference.guides.slds import SLDSGuide, observed_log_likelihood
-from navsds.models.slds import (
-    SLDS,
+from navsds.inference.collapsed import observed_log_likelihood
+from navsds.inference.guides.laplace_em import SLDSGuide
+from navsds.models.slds import SLDS
+from navsds.models.slds_emissions import (
     GaussianEmissions,
-    Transitions,
-    dynamics_log_lik,
-    leading_row_normaliser,
-    mean_transition_factors,
-    spd_inverse,
-    transition_curvature,
-    transition_log_lik,
-    transition_log_probs,
-    transition_normaliser,
+    GeneralEmissions,
+    IdentityEmissions,
+    OrthogonalEmissions,
 )
+from navsds.models.slds_linear_dynamics import dynamics_log_lik
+from navsds.models.slds_params import spd_inverse
+from navsds.models.slds_transitions import (
+    RecurrentOnlyTransitions,
+    RecurrentTransitions,
+    StationaryTransitions,
+    Transitions,
+)
+
+#: The transitions parts by the form of their logits (the test's definitions below branch on it).
+PARTS = {
+    "stationary": StationaryTransitions,
+    "recurrent": RecurrentTransitions,
+    "recurrent_only": RecurrentOnlyTransitions,
+}
 
 
 def _params_fn(model):
@@ -53,13 +64,13 @@ def prior_params(model, seed):
 
 @pytest.mark.parametrize("kind", ["stationary", "recurrent", "recurrent_only"])
 def test_observed_state_likelihood_is_exact(kind):
-    model = SLDS(2, 2, emissions=None, transitions=Transitions(kind))
+    model = SLDS(2, 2, emissions=None, transitions=PARTS[kind]())
     sites, p, x = prior_draw(model, 0, 3, 5)
     exact = observed_log_likelihood(model, p, x)
     paths = np.array(list(itertools.product(range(2), repeat=5)))
     for b in range(3):
         dyn = dynamics_log_lik(p, x[b])
-        trans = transition_log_probs(p, kind, x[b])
+        trans = _reference_log_probs(p, kind, x[b])
         scores = p.log_init[paths[:, 0]] + dyn[np.arange(5), paths].sum(1)
         scores = scores + trans[np.arange(4), paths[:, :-1], paths[:, 1:]].sum(1)
         np.testing.assert_allclose(exact[b], jax.scipy.special.logsumexp(scores), rtol=1e-12)
@@ -83,7 +94,7 @@ def test_input_driven_likelihood_is_exact_and_is_the_models(kind):
     """With inputs, the forward algorithm equals brute-force enumeration of z over the definition's
     logits (W u_t in the switch into z_t), and numpyro's own enumeration of the model scores the same;
     padded steps, whatever their inputs hold (NaN here), change nothing."""
-    model = SLDS(2, 2, emissions=None, transitions=Transitions(kind, input_dim=1))
+    model = SLDS(2, 2, emissions=None, transitions=PARTS[kind](input_dim=1))
     u = jnp.asarray(np.random.default_rng(0).choice([-2.0, 2.0], size=(3, 5, 1)))
     sites, p, x = prior_draw(model, 0, 3, 5, inputs=u)
     exact = observed_log_likelihood(model, p, x, inputs=u)
@@ -108,7 +119,7 @@ def test_input_driven_likelihood_is_exact_and_is_the_models(kind):
 def test_inputs_drive_the_sampled_switches_at_their_own_step(kind):
     """W = (+5, -5) and u_t = +-2: the model's z_t follows u_t (not u_{t-1}) in every sampled step t >= 1
     (a wrong switch has probability ~1e-9), with no recurrence or stickiness to blur it."""
-    model = SLDS(2, 1, emissions=None, transitions=Transitions(kind, input_dim=1))
+    model = SLDS(2, 1, emissions=None, transitions=PARTS[kind](input_dim=1))
     u = jnp.asarray(np.random.default_rng(1).choice([-2.0, 2.0], size=(4, 30, 1)))
     sites = {"slds/W": jnp.array([[5.0], [-5.0]]), "slds/R": jnp.zeros((2, 1)), "slds/r": jnp.zeros(2)}
     if kind == "recurrent":
@@ -145,7 +156,8 @@ def test_fast_transition_terms_equal_the_definition(kind, num_inputs):
     normaliser per row, with a hand-written gradient) equal log_softmax of the full logits, in value
     and gradient; transition_curvature is the negative block-diagonal Hessian in x. With inputs, the
     logits of z_t gain W u_t (u_t, not u_{t-1})."""
-    model = SLDS(3, 2, emissions=None, transitions=Transitions(kind, input_dim=num_inputs))
+    tr = PARTS[kind](input_dim=num_inputs) if num_inputs else PARTS[kind]()
+    model = SLDS(3, 2, emissions=None, transitions=tr)
     p = prior_params(model, 1)
     p = p._replace(trans_logits=3.0 * jax.random.normal(jax.random.PRNGKey(2), (3, 3)))
     if kind != "stationary":
@@ -159,22 +171,22 @@ def test_fast_transition_terms_equal_the_definition(kind, num_inputs):
         u = jax.random.normal(jax.random.PRNGKey(7), (2, 6, num_inputs))
         # the inputs matter, and at the step they belong to
         shifted = jnp.concatenate([u[:, 1:], u[:, :1]], axis=1)
-        change = transition_log_probs(p, kind, x, u) - transition_log_probs(p, kind, x, shifted)
+        change = tr.log_probs(p, x, u) - tr.log_probs(p, x, shifted)
         assert float(jnp.max(jnp.abs(change))) > 0.1
     ref = _reference_log_probs(p, kind, x, u)
-    np.testing.assert_allclose(transition_log_probs(p, kind, x, u), ref, atol=1e-12)
+    np.testing.assert_allclose(tr.log_probs(p, x, u), ref, atol=1e-12)
     np.testing.assert_allclose(
-        transition_normaliser(p, kind, x, u),
+        tr.normaliser(p, x, u),
         jax.scipy.special.logsumexp(_reference_logits(p, kind, x, u), -1),
         rtol=1e-12,
     )
-    np.testing.assert_allclose(transition_log_lik(p, kind, x, w, u), jnp.sum(w * ref, axis=(-3, -2, -1)), rtol=1e-12)
+    np.testing.assert_allclose(tr.log_lik(p, x, w, u), jnp.sum(w * ref, axis=(-3, -2, -1)), rtol=1e-12)
 
     def with_theta(theta):
         return p._replace(trans_logits=theta[0], R=theta[1], r=theta[2], W=theta[3])
 
     def fast(theta, xx):
-        return jnp.sum(transition_log_lik(with_theta(theta), kind, xx, w, u))
+        return jnp.sum(tr.log_lik(with_theta(theta), xx, w, u))
 
     def slow(theta, xx):
         return jnp.sum(w * _reference_log_probs(with_theta(theta), kind, xx, u))
@@ -187,29 +199,31 @@ def test_fast_transition_terms_equal_the_definition(kind, num_inputs):
     one = lambda xx: jnp.sum(w[0] * _reference_log_probs(p, kind, xx, u0))  # noqa: E731
     hess = -jax.jacrev(jax.jacrev(one))(x[0])  # [6, 2, 6, 2]
     blocks = jnp.stack([hess[t, :, t, :] for t in range(5)])
-    np.testing.assert_allclose(transition_curvature(p, kind, x[0], w[0], u0), blocks, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(tr.curvature(p, x[0], w[0], u0), blocks, rtol=1e-10, atol=1e-12)
 
 
 @pytest.mark.parametrize(
     ("kind", "num_inputs"), [("stationary", 0), ("recurrent", 0), ("recurrent_only", 0), ("recurrent", 1)]
 )
 def test_mean_transition_factors_are_the_average_over_draws(kind, num_inputs):
-    model = SLDS(3, 2, emissions=None, transitions=Transitions(kind, input_dim=num_inputs))
+    tr = PARTS[kind](input_dim=num_inputs) if num_inputs else PARTS[kind]()
+    model = SLDS(3, 2, emissions=None, transitions=tr)
     p = prior_params(model, 2)
     xs = jax.random.normal(jax.random.PRNGKey(0), (2, 5, 7, 2))  # [B, S, T, D]
     u = jax.random.normal(jax.random.PRNGKey(1), (2, 7, 1)) if num_inputs else None
-    per_draw = transition_log_probs(p, kind, xs, None if u is None else u[:, None])
-    shared, col, row = mean_transition_factors(p, kind, xs, u)
+    per_draw = tr.log_probs(p, xs, None if u is None else u[:, None])
+    shared, col, row = tr.mean_factors(p, xs, u)
     dense = shared + col[..., None, :] + row[..., :, None]
     np.testing.assert_allclose(dense, per_draw.mean(axis=1), rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("kind", ["recurrent", "recurrent_only"])
 def test_the_leading_layout_normaliser_equals_the_definition(kind):
-    """leading_row_normaliser (the M-step's layout: states first, every draw and step on the trailing
+    """leading_normaliser (the M-step's layout: states first, every draw and step on the trailing
     axes) equals logsumexp of the full logits, in value and in its hand-written gradient with respect
     to log_P and the recurrence logits."""
-    model = SLDS(3, 2, emissions=None, transitions=Transitions(kind))
+    tr = PARTS[kind]()
+    model = SLDS(3, 2, emissions=None, transitions=tr)
     p = prior_params(model, 1)
     p = p._replace(trans_logits=3.0 * jax.random.normal(jax.random.PRNGKey(2), (3, 3)))
     rec = 3.0 * jax.random.normal(jax.random.PRNGKey(3), (3, 4, 5))  # [K, ...]
@@ -221,7 +235,7 @@ def test_the_leading_layout_normaliser_equals_the_definition(kind):
         return jnp.moveaxis(jax.scipy.special.logsumexp(logits, axis=-1), -1, 0)
 
     def fast(log_p, rec):
-        return leading_row_normaliser(p._replace(trans_logits=log_p), kind, rec)
+        return tr.leading_normaliser(p._replace(trans_logits=log_p), rec)
 
     np.testing.assert_allclose(fast(p.trans_logits, rec), reference(p.trans_logits, rec), rtol=1e-12)
     got = jax.grad(lambda a, b: jnp.sum(weights * fast(a, b)), (0, 1))(p.trans_logits, rec)
@@ -233,7 +247,7 @@ def test_the_leading_layout_normaliser_equals_the_definition(kind):
 def test_recurrent_normaliser_is_exact_for_wide_logits():
     """Logits spread over hundreds of nats (far past where a naive exp(logits) over- or underflows):
     the shifted-exponential normaliser still equals logsumexp."""
-    model = SLDS(4, 2, emissions=None, transitions=Transitions("recurrent"))
+    model = SLDS(4, 2, emissions=None, transitions=RecurrentTransitions())
     p = prior_params(model, 0)
     p = p._replace(
         trans_logits=jnp.array([[300.0, -200.0, 0.0, 5.0]] * 4) * jnp.array([[1.0], [-1.0], [0.5], [0.1]]),
@@ -241,7 +255,7 @@ def test_recurrent_normaliser_is_exact_for_wide_logits():
     )
     x = 3.0 * jax.random.normal(jax.random.PRNGKey(0), (20, 2))
     want = _reference_log_probs(p, "recurrent", x)
-    np.testing.assert_allclose(transition_log_probs(p, "recurrent", x), want, atol=1e-9)
+    np.testing.assert_allclose(model.transitions.log_probs(p, x), want, atol=1e-9)
 
 
 def test_log_prior_is_finite_at_a_float32_fit_whose_inverted_covariance_rounds_asymmetric():
@@ -269,7 +283,7 @@ def test_log_prior_is_finite_at_a_float32_fit_whose_inverted_covariance_rounds_a
 
 
 def test_observed_state_padding_is_exact():
-    model = SLDS(3, 2, emissions=None, transitions=Transitions("recurrent"))
+    model = SLDS(3, 2, emissions=None, transitions=RecurrentTransitions())
     _, p, x = prior_draw(model, 1, 2, 6)
     padded = jnp.concatenate([x, 100.0 * jnp.ones((2, 4, 2))], axis=1)
     mask = jnp.arange(10) < 6
@@ -282,7 +296,7 @@ def test_observed_state_padding_is_exact():
 
 def test_latent_state_padding_gives_the_same_elbo():
     # stationary transitions: no Monte Carlo, so padded and unpadded must agree to rounding
-    model = SLDS(2, 2, 3, transitions=Transitions("stationary"))
+    model = SLDS(2, 2, 3, transitions=StationaryTransitions())
     p = prior_params(model, 2)
     y = jnp.asarray(np.random.default_rng(0).normal(size=(2, 7, 3)))
     y_pad = jnp.concatenate([y, jnp.full((2, 5, 3), 50.0)], axis=1)
@@ -302,28 +316,33 @@ def test_latent_state_padding_gives_the_same_elbo():
 def test_recurrent_only_ignores_previous_state_and_stationary_ignores_x():
     rng = np.random.default_rng(3)
     x = jnp.asarray(rng.normal(size=(6, 3)))
-    model = SLDS(4, 3, emissions=None, transitions=Transitions("recurrent_only"))
+    model = SLDS(4, 3, emissions=None, transitions=RecurrentOnlyTransitions())
     p = prior_params(model, 3)
-    lp = transition_log_probs(p._replace(trans_logits=jnp.asarray(rng.normal(size=(4, 4)))), "recurrent_only", x)
+    lp = model.transitions.log_probs(p._replace(trans_logits=jnp.asarray(rng.normal(size=(4, 4)))), x)
     np.testing.assert_allclose(lp, jnp.broadcast_to(lp[:, :1], lp.shape), atol=0)  # every row i the same
     np.testing.assert_allclose(jnp.exp(lp).sum(-1), 1.0, rtol=1e-12)
     assert float(jnp.max(jnp.abs(lp[0] - lp[1]))) > 1e-3  # but it does depend on x
-    stat = SLDS(4, 3, emissions=None, transitions=Transitions("stationary"))
+    stat = SLDS(4, 3, emissions=None, transitions=StationaryTransitions())
     ps = prior_params(stat, 4)
-    a = transition_log_probs(ps._replace(R=jnp.ones((4, 3))), "stationary", x)
-    b = transition_log_probs(ps._replace(R=jnp.ones((4, 3))), "stationary", 10 * x + 3)
+    a = stat.transitions.log_probs(ps._replace(R=jnp.ones((4, 3))), x)
+    b = stat.transitions.log_probs(ps._replace(R=jnp.ones((4, 3))), 10 * x + 3)
     np.testing.assert_array_equal(a, b)
 
 
-def test_prior_and_posterior_predictive_sample_trajectories():
-    model = SLDS(3, 2, 4, transitions=Transitions("recurrent"))
+@pytest.mark.parametrize(
+    ("emissions", "n"), [(GeneralEmissions(), 4), (OrthogonalEmissions(), 4), (IdentityEmissions(), 2)]
+)
+def test_prior_and_posterior_predictive_sample_trajectories(emissions, n):
+    # every emissions part runs inside the model (identity emissions' C was once [N, N, D] there)
+    model = SLDS(3, 2, n, transitions=RecurrentTransitions(), emissions=emissions)
     s = Predictive(model, num_samples=5)(jax.random.PRNGKey(0), num_sequences=2, num_steps=8)
-    assert s["slds/y"].shape == (5, 8, 2, 4) and s["slds/x"].shape == (5, 8, 2, 2)
+    assert s["slds/y"].shape == (5, 8, 2, n) and s["slds/x"].shape == (5, 8, 2, 2)
     assert s["slds/z"].shape == (5, 8, 2)
+    assert bool(jnp.all(jnp.isfinite(s["slds/y"])))
 
 
 def test_orthogonal_emissions_have_orthonormal_columns_under_the_prior_and_score_as_their_sites():
-    model = SLDS(2, 2, 4, emissions=GaussianEmissions(kind="orthogonal"))
+    model = SLDS(2, 2, 4, emissions=OrthogonalEmissions())
     for seed in range(3):
         p = prior_params(model, seed)
         np.testing.assert_allclose(p.C.T @ p.C, np.eye(2), atol=1e-12)
@@ -332,7 +351,7 @@ def test_orthogonal_emissions_have_orthonormal_columns_under_the_prior_and_score
         again = handlers.substitute(handlers.seed(_params_fn(model), 1), data=sites)()
         np.testing.assert_allclose(again.C, p.C, atol=1e-12)
     with pytest.raises(ValueError, match="orthogonal emissions need obs_dim >= latent_dim"):
-        SLDS(2, 3, 2, emissions=GaussianEmissions(kind="orthogonal"))
+        SLDS(2, 3, 2, emissions=OrthogonalEmissions())
 
 
 def test_bad_input_is_refused():
@@ -340,8 +359,16 @@ def test_bad_input_is_refused():
         SLDS(0, 2)
     with pytest.raises(ValueError, match="latent_dim"):
         SLDS(2, 0)
-    with pytest.raises(ValueError, match="transitions kind"):
-        Transitions("sticky")
+    with pytest.raises(ValueError, match=r"SLDS\.transitions must be one of the transitions parts"):
+        SLDS(2, 2, transitions="recurrent")
+    with pytest.raises(ValueError, match=r"SLDS\.emissions must be one of the emissions parts"):
+        SLDS(2, 2, emissions="identity")
+    with pytest.raises(ValueError, match="identity emissions need obs_dim == latent_dim"):
+        SLDS(2, 2, 3, emissions=IdentityEmissions())
+    with pytest.raises(ValueError, match=r"RecurrentTransitions\.weight_scale must be positive"):
+        RecurrentTransitions(weight_scale=0.0)
+    with pytest.raises(ValueError, match=r"GeneralEmissions\.noise_var must be positive"):
+        GeneralEmissions(noise_var=-1.0)
     guide = SLDSGuide(SLDS(2, 2, 3))
     y = np.zeros((2, 5, 3))
     y[1, 2, 0] = np.nan
@@ -353,14 +380,14 @@ def test_bad_input_is_refused():
         guide.check_input(np.zeros((2, 5, 3)), mask)
     with pytest.raises(ValueError, match="features per step"):
         guide.check_input(np.zeros((2, 5, 4)))
-    # inputs: only for the recurrent kinds, of the data's shape, finite where the data are valid
-    with pytest.raises(ValueError, match="inputs drive the recurrent kinds only"):
-        Transitions("stationary", input_dim=1)
+    # inputs: only for the recurrent parts, of the data's shape, finite where the data are valid
+    with pytest.raises(TypeError, match="input_dim"):
+        StationaryTransitions(input_dim=1)
     with pytest.raises(ValueError, match="input_dim must be a whole number"):
-        Transitions(input_dim=-1)
+        RecurrentTransitions(input_dim=-1)
     with pytest.raises(ValueError, match="inputs were given but the transitions take none"):
         guide.check_input(np.zeros((2, 5, 3)), inputs=np.zeros((2, 5, 1)))
-    driven = SLDSGuide(SLDS(2, 2, 3, transitions=Transitions(input_dim=2)))
+    driven = SLDSGuide(SLDS(2, 2, 3, transitions=RecurrentTransitions(input_dim=2)))
     with pytest.raises(ValueError, match="take 2 inputs per step"):
         driven.check_input(np.zeros((2, 5, 3)))
     with pytest.raises(ValueError, match=r"inputs must be \[sequences, steps, inputs\] = \(2, 5, 2\), got \(2, 4, 2\)"):
@@ -374,6 +401,31 @@ def test_bad_input_is_refused():
     driven.check_input(np.zeros((2, 5, 3)), mask, inputs=u)  # padding may hold anything
     p = prior_params(driven.model, 0)
     with pytest.raises(ValueError, match="input-driven transitions need inputs"):
-        transition_log_probs(p, "recurrent", jnp.zeros((5, 2)))
+        driven.model.transitions.log_probs(p, jnp.zeros((5, 2)))
     with pytest.raises(ValueError, match="inputs were given but the parameters have no input weights"):
-        transition_log_probs(prior_params(SLDS(2, 2, 3), 0), "recurrent", jnp.zeros((5, 2)), jnp.zeros((5, 2)))
+        RecurrentTransitions().log_probs(prior_params(SLDS(2, 2, 3), 0), jnp.zeros((5, 2)), jnp.zeros((5, 2)))
+
+
+def test_the_deprecated_spellings_build_the_parts_and_warn():
+    """``Transitions(kind, ...)`` and ``GaussianEmissions(kind=...)`` keep working for one release:
+    they return the part of that kind with the same options, with a DeprecationWarning."""
+    cases = [
+        (lambda: Transitions("stationary", stickiness=2.0), StationaryTransitions(stickiness=2.0)),
+        (lambda: Transitions("recurrent", input_dim=2), RecurrentTransitions(input_dim=2)),
+        (lambda: Transitions(), RecurrentTransitions()),
+        # the old class took every field for every kind and ignored the ones the kind does not use
+        (lambda: Transitions("recurrent_only", stickiness=5.0), RecurrentOnlyTransitions()),
+        (lambda: GaussianEmissions(kind="identity", noise_var=0.02), IdentityEmissions(noise_var=0.02)),
+        (lambda: GaussianEmissions(), GeneralEmissions()),
+        (lambda: GaussianEmissions(kind="orthogonal"), OrthogonalEmissions()),
+    ]
+    for build, want in cases:
+        with pytest.warns(DeprecationWarning, match="deprecated"):
+            got = build()
+        assert got == want and type(got) is type(want)
+    with pytest.warns(DeprecationWarning), pytest.raises(ValueError, match="transitions kind"):
+        Transitions("sticky")
+    with pytest.warns(DeprecationWarning), pytest.raises(ValueError, match="inputs drive the recurrent transitions"):
+        Transitions("stationary", input_dim=1)
+    with pytest.warns(DeprecationWarning), pytest.raises(ValueError, match="emissions kind"):
+        GaussianEmissions(kind="diagonal")

@@ -1,7 +1,8 @@
-"""A fitted rSLDS as slot dynamics: one constant-velocity mode is ConstantVelocity; with several modes
-``predict`` has the moments of the stated model (a Monte Carlo of the rSLDS's own sampler); the frame
-puts the model where it says; ``transition`` is ``predict`` at a point mass; the slot filter runs with
-it; a fitted rSLDS moves a belief along its velocity; bad input names the argument."""
+"""A fitted rSLDS as slot dynamics (SLDSSlotDynamics): one constant-velocity mode is
+ConstantVelocity; with several modes ``predict`` has the moments of the stated model (a Monte Carlo
+of the rSLDS's own sampler); the frame puts the model where it says; ``transition`` is ``predict``
+at a point mass; the slot filter runs with it; a fitted rSLDS moves a belief along its velocity;
+bad input names the argument."""
 
 import dataclasses
 
@@ -12,13 +13,17 @@ import pytest
 
 from navsds.datasets.selection import egocentric_selection, select_trajectories
 from navsds.datasets.synthetic import generate_scene, generate_scenes
-from navsds.evaluation.predictors import SLDSFitted, SLDSPredictor, TrajectorySet
-from navsds.inference.guides.slds import SLDSGuide
+from navsds.evaluation.predictors import SLDSPredictor, TrajectorySet
+from navsds.inference.guides.laplace_em import SLDSGuide
+from navsds.inference.slds_fit import SLDSFitted
 from navsds.inference.slot_filter import SlotFilter
 from navsds.models.association import ConstantVelocity, PedestrianSlots
 from navsds.models.scene import SceneModel, scene_inputs
-from navsds.models.slds import SLDS, GaussianEmissions, SLDSParams, sample_step, transition_log_probs
-from navsds.models.slds_dynamics import SLDSDynamics
+from navsds.models.slds import SLDS, sample_step
+from navsds.models.slds_emissions import GeneralEmissions, IdentityEmissions
+from navsds.models.slds_params import SLDSParams
+from navsds.models.slds_slot_dynamics import SLDSSlotDynamics
+from navsds.models.slds_transitions import RecurrentOnlyTransitions, RecurrentTransitions, StationaryTransitions
 from tests.inference.test_slot_filter import _region_slots
 
 DT = 0.1
@@ -30,6 +35,12 @@ HEADING = 0.4
 MEAN = np.array([4.0, 0.5, 1.0, 0.3])
 CHOL = np.array([[0.8, 0, 0, 0], [0.2, 0.6, 0, 0], [0.1, 0, 0.5, 0], [0, 0.1, -0.1, 0.4]])
 COV = CHOL @ CHOL.T
+#: The transitions parts by the form of their logits (the test's modes below are written per form).
+PARTS = {
+    "stationary": StationaryTransitions,
+    "recurrent": RecurrentTransitions,
+    "recurrent_only": RecurrentOnlyTransitions,
+}
 
 
 def make_params(A, b, Q, trans_logits=None, R=None, r=None) -> SLDSParams:
@@ -98,7 +109,7 @@ def stationary_by_power(params: SLDSParams, kind: str, u: jax.Array) -> jax.Arra
     """[N, K] the stationary distribution of the chain frozen at each u [N, 4], by matrix powers of
     the model's own transition probabilities (not the module's linear solve)."""
     pj = jax.tree_util.tree_map(jnp.asarray, params)
-    trans = jnp.exp(transition_log_probs(pj, kind, jnp.stack([u, u], 1))[:, 0])  # [N, K, K]
+    trans = jnp.exp(PARTS[kind]().log_probs(pj, jnp.stack([u, u], 1))[:, 0])  # [N, K, K]
     return jnp.linalg.matrix_power(trans, 256)[:, 0]
 
 
@@ -109,7 +120,7 @@ def monte_carlo_step(params, kind, mean, chol, num, key, prev_mode=stationary_by
     x = mean + np.asarray(jax.random.normal(k_x, (num, 4))) @ chol.T
     u = jnp.asarray(to_model(x))
     z_prev = jax.random.categorical(k_z, jnp.log(prev_mode(params, kind, u)))
-    _, u_next = sample_step(k_step, jax.tree_util.tree_map(jnp.asarray, params), kind, z_prev, u)
+    _, u_next = sample_step(k_step, jax.tree_util.tree_map(jnp.asarray, params), PARTS[kind](), z_prev, u)
     return to_world(np.asarray(u_next))
 
 
@@ -144,7 +155,7 @@ def cv_mode(cv: ConstantVelocity, scale: np.ndarray) -> SLDSParams:
 def test_one_constant_velocity_mode_is_constant_velocity(kind, scale, origin, heading):
     # constant velocity with isotropic noise commutes with translations and rotations: any frame gives it
     cv = ConstantVelocity(accel_std=0.7, velocity_std=1.3, dt=DT)
-    dyn = SLDSDynamics(cv_mode(cv, scale), scale, kind, velocity_std=1.3, origin=origin, heading=heading)
+    dyn = SLDSSlotDynamics(cv_mode(cv, scale), scale, PARTS[kind](), velocity_std=1.3, origin=origin, heading=heading)
     rng = np.random.default_rng(0)
     mean = jnp.asarray(rng.normal(size=(5, 4)))
     half = rng.normal(size=(5, 4, 4))
@@ -160,7 +171,7 @@ def test_one_constant_velocity_mode_is_constant_velocity(kind, scale, origin, he
 @pytest.mark.parametrize("kind", ["recurrent_only", "recurrent", "stationary"])
 def test_predict_has_the_moments_of_the_rslds_step(kind):
     params = three_modes(kind)
-    dyn = SLDSDynamics(params, SCALE, kind, origin=ORIGIN, heading=HEADING)
+    dyn = SLDSSlotDynamics(params, SCALE, PARTS[kind](), origin=ORIGIN, heading=HEADING)
     mean, cov = (np.asarray(a) for a in dyn.predict(jnp.asarray(MEAN), jnp.asarray(COV)))
     samples = monte_carlo_step(params, kind, MEAN, CHOL, 500_000, jax.random.PRNGKey(1))
     assert_moments(samples, mean, cov)
@@ -186,7 +197,7 @@ def test_the_frame_puts_the_model_frame_at_origin_and_heading():
     # along the model's +x velocity axis; no noise to speak of
     a = np.block([[0.5 * EYE, 0 * EYE], [0 * EYE, EYE]])
     params = make_params(a[None], np.array([[0.0, 0.0, 0.5, 0.0]]), 1e-8 * np.eye(4)[None])
-    dyn = SLDSDynamics(params, SCALE, "recurrent_only", origin=(10.0, -4.0), heading=np.pi / 2)
+    dyn = SLDSSlotDynamics(params, SCALE, RecurrentOnlyTransitions(), origin=(10.0, -4.0), heading=np.pi / 2)
     mean, cov = dyn.predict(jnp.array([14.0, 2.0, 0.0, 0.0]), 1e-12 * jnp.eye(4))
     # halfway to (10, -4); the drift is 0.5 * 0.8 m/s along world +y (the model's +x)
     np.testing.assert_allclose(mean, [12.0, -1.0, 0.0, 0.4], atol=1e-9)
@@ -195,7 +206,7 @@ def test_the_frame_puts_the_model_frame_at_origin_and_heading():
 
 def test_transition_samples_have_the_moments_of_a_point_mass_prediction():
     params = three_modes("recurrent")
-    dyn = SLDSDynamics(params, SCALE, "recurrent", origin=ORIGIN, heading=HEADING)
+    dyn = SLDSSlotDynamics(params, SCALE, RecurrentTransitions(), origin=ORIGIN, heading=HEADING)
     state = jnp.asarray(MEAN)
     step = dyn.transition(state)
     assert step.batch_shape == () and step.event_shape == (4,)
@@ -208,7 +219,7 @@ def test_transition_samples_have_the_moments_of_a_point_mass_prediction():
 
 
 def test_predict_is_batched_and_jits():
-    dyn = SLDSDynamics(three_modes("recurrent"), SCALE, "recurrent", origin=ORIGIN, heading=HEADING)
+    dyn = SLDSSlotDynamics(three_modes("recurrent"), SCALE, RecurrentTransitions(), origin=ORIGIN, heading=HEADING)
     rng = np.random.default_rng(4)
     mean = rng.normal(size=(3, 5, 4)) + MEAN
     half = 0.5 * rng.normal(size=(3, 5, 4, 4))
@@ -224,8 +235,8 @@ def test_predict_is_batched_and_jits():
 
 def test_equal_dynamics_are_equal_and_hash_alike():
     # a SceneModel keys compile caches (functools.lru_cache of the experiments' runner)
-    one = SLDSDynamics(three_modes("recurrent"), SCALE, "recurrent")
-    two = SLDSDynamics(three_modes("recurrent"), tuple(SCALE), "recurrent")
+    one = SLDSSlotDynamics(three_modes("recurrent"), SCALE, RecurrentTransitions())
+    two = SLDSSlotDynamics(three_modes("recurrent"), tuple(SCALE), RecurrentTransitions())
     assert one == two and hash(one) == hash(two)
     assert one != dataclasses.replace(one, heading=0.1)
     assert hash(SceneModel(PedestrianSlots(dynamics=one))) == hash(SceneModel(PedestrianSlots(dynamics=two)))
@@ -235,7 +246,7 @@ def test_equal_dynamics_are_equal_and_hash_alike():
 # In the slot filter, and from a fit
 
 
-def pedestrian_modes() -> SLDSDynamics:
+def pedestrian_modes() -> SLDSSlotDynamics:
     """Walk (constant velocity, 0.5 m/s^2 of white-noise acceleration) and slow down (velocity halves
     each step), switched by the velocity; translation invariant, so the world origin is as good as any."""
     s, s_inv = np.diag([5.0, 5.0, 1.0, 1.0]), np.diag([0.2, 0.2, 1.0, 1.0])
@@ -245,7 +256,8 @@ def pedestrian_modes() -> SLDSDynamics:
     A = np.stack([s_inv @ walk @ s, s_inv @ slow @ s])
     Q = np.stack([s_inv @ q @ s_inv, s_inv @ (q + 1e-4 * np.eye(4)) @ s_inv])
     R = np.array([[0, 0, 1.0, 0.5], [0, 0, -1.0, -0.5]])
-    return SLDSDynamics(make_params(A, np.zeros((2, 4)), Q, R=R, r=np.zeros(2)), np.diag(s), "recurrent_only")
+    params = make_params(A, np.zeros((2, 4)), Q, R=R, r=np.zeros(2))
+    return SLDSSlotDynamics(params, np.diag(s), RecurrentOnlyTransitions())
 
 
 @pytest.mark.slow
@@ -275,12 +287,13 @@ def test_a_fitted_rslds_moves_the_belief_along_its_velocity():
     sel = select_trajectories(generate_scenes(2, 0), "pedestrian", steps=30)
     tracks, _ = egocentric_selection(sel)
     train = TrajectorySet(tracks.positions, tracks.velocities)
-    predictor = SLDSPredictor(num_states=2, transitions="recurrent", iters=2, init_restarts=1, init_arhmm_iters=2)
+    predictor = SLDSPredictor(num_states=2, transitions=RecurrentTransitions(), iters=2, init_restarts=1,
+                              init_arhmm_iters=2)
     fitted = predictor.fit(train, jax.random.PRNGKey(0))
     cov = jnp.diag(jnp.array([0.1, 0.1, 0.05, 0.05]))
     # the egocentric frames walk along +x; heading pi / 2 turns that onto world +y
     for heading, velocity in [(0.0, (1.2, 0.0)), (np.pi / 2, (0.0, 1.2))]:
-        dyn = SLDSDynamics.from_fitted(fitted, heading=heading, origin=(2.0, 3.0))
+        dyn = SLDSSlotDynamics.from_fitted(fitted, heading=heading, origin=(2.0, 3.0))
         start = jnp.array([2.0, 3.0, *velocity])
         mean, next_cov = dyn.predict(start, cov)
         assert np.isfinite(mean).all() and np.all(np.linalg.eigvalsh(np.asarray(next_cov)) > 0)
@@ -294,21 +307,21 @@ def test_a_fitted_rslds_moves_the_belief_along_its_velocity():
 def test_a_latent_fit_is_rewritten_on_the_kinematic_state():
     # identity emissions y = x + d: the dynamics of y - noise = x + d are the fit's, shifted by d
     params = three_modes("recurrent")._replace(d=np.array([0.3, -0.2, 0.1, 0.05]))
-    model = SLDS(3, 4, 4, emissions=GaussianEmissions(kind="identity"))
+    model = SLDS(3, 4, 4, emissions=IdentityEmissions())
     fitted = SLDSFitted(SLDSGuide(model), params, SCALE)
-    folded = SLDSDynamics.from_fitted(fitted)
-    raw = SLDSDynamics(params, SCALE, "recurrent")
+    folded = SLDSSlotDynamics.from_fitted(fitted)
+    raw = SLDSSlotDynamics(params, SCALE, RecurrentTransitions())
     shift = jnp.asarray(SCALE * params.d)
     mean, cov = folded.predict(jnp.asarray(MEAN), jnp.asarray(COV))
     raw_mean, raw_cov = raw.predict(jnp.asarray(MEAN) - shift, jnp.asarray(COV))
     np.testing.assert_allclose(mean, raw_mean + shift, rtol=0, atol=1e-12)
     np.testing.assert_allclose(cov, raw_cov, rtol=0, atol=1e-12)
-    assert folded.kind == "recurrent" and folded.scale == tuple(SCALE)
-    general = SLDSFitted(SLDSGuide(SLDS(3, 4, 4, emissions=GaussianEmissions(kind="general"))), params, SCALE)
-    with pytest.raises(ValueError, match="general emissions"):
-        SLDSDynamics.from_fitted(general)
+    assert folded.transitions == RecurrentTransitions() and folded.scale == tuple(SCALE)
+    general = SLDSFitted(SLDSGuide(SLDS(3, 4, 4, emissions=GeneralEmissions())), params, SCALE)
+    with pytest.raises(ValueError, match="fitted: GeneralEmissions: the latent state is not the observation"):
+        SLDSSlotDynamics.from_fitted(general)
     with pytest.raises(ValueError, match="3 dims"):
-        SLDSDynamics.from_fitted(SLDSFitted(SLDSGuide(SLDS(3, 3, 3, emissions=None)), params, SCALE))
+        SLDSSlotDynamics.from_fitted(SLDSFitted(SLDSGuide(SLDS(3, 3, 3, emissions=None)), params, SCALE))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -333,12 +346,12 @@ def _two_absorbing_modes() -> SLDSParams:
         ({"params": _bad_params(b=np.full((3, 4), np.nan))}, r"params\.b has a non-finite"),
         ({"params": _bad_params(trans_logits=np.full((3, 3), -np.inf))}, r"params\.trans_logits has a non-finite"),
         ({"params": _bad_params(Q=-np.broadcast_to(np.eye(4), (3, 4, 4)))}, r"params\.Q\[0\] is not"),
-        ({"params": _two_absorbing_modes(), "kind": "stationary"}, r"params\.trans_logits: .*unique"),
+        ({"params": _two_absorbing_modes(), "transitions": StationaryTransitions()}, r"params\.trans_logits: .*unique"),
         ({"params": (1, 2)}, r"params must be SLDSParams"),
         ({"scale": np.ones(3)}, r"scale must have shape \(4,\)"),
         ({"scale": np.array([1.0, 1.0, 0.0, 1.0])}, r"scale must be positive"),
         ({"scale": np.array([1.0, 1.0, np.inf, 1.0])}, r"scale must be positive and finite"),
-        ({"kind": "sticky"}, r"kind must be one of"),
+        ({"transitions": "sticky"}, r"transitions must be a transitions part"),
         ({"velocity_std": 0.0}, r"velocity_std must be positive"),
         ({"origin": (1.0, 2.0, 3.0)}, r"origin must be 2 finite"),
         ({"heading": np.nan}, r"heading must be finite"),
@@ -346,13 +359,13 @@ def _two_absorbing_modes() -> SLDSParams:
     ],
 )
 def test_bad_input_raises_naming_the_argument(kwargs, match):
-    args = {"params": three_modes("recurrent"), "scale": SCALE, "kind": "recurrent", **kwargs}
+    args = {"params": three_modes("recurrent"), "scale": SCALE, "transitions": RecurrentTransitions(), **kwargs}
     with pytest.raises(ValueError, match=match):
-        SLDSDynamics(**args)
+        SLDSSlotDynamics(**args)
 
 
 def test_states_of_the_wrong_size_raise():
-    dyn = SLDSDynamics(three_modes("recurrent"), SCALE, "recurrent")
+    dyn = SLDSSlotDynamics(three_modes("recurrent"), SCALE, RecurrentTransitions())
     with pytest.raises(ValueError, match=r"state must be \[\.\.\., 4\]"):
         dyn.predict(jnp.zeros((3, 2)), jnp.eye(2)[None].repeat(3, 0))
     with pytest.raises(ValueError, match=r"covariance must be \[\.\.\., 4, 4\]"):

@@ -1,61 +1,23 @@
 """A fitted rSLDS as the hidden pedestrians' slot dynamics (the :class:`~navsds.models.association.Dynamics`
 protocol), by moment matching its modes' predictions.
 
-The rSLDS (:mod:`navsds.models.slds`, fitted by :class:`~navsds.evaluation.predictors.SLDSPredictor`)
-works on the kinematic state ``s = (x, y, vx, vy)`` (metres, m/s) divided by a per-dimension
-``scale``, in an agent's egocentric frame. A slot's belief is one Gaussian over ``s`` in world
-coordinates; one step of :meth:`SLDSDynamics.predict`:
-
-1. world -> model frame, ``u = W (s - o)`` with ``W = diag(scale)^-1 blockdiag(Rot(-heading), Rot(-heading))``
-   and ``o = (origin, 0, 0)``: the belief becomes ``N(mu, P)`` in scaled model units;
-2. the next mode's probabilities ``pi(u)`` (below), a softmax of a linear function of ``u``, are
-   integrated over ``u ~ N(mu, P)`` by a 2-D Gauss-Hermite rule (:func:`~navsds.numerics.quadrature.gauss_hermite`)
-   on the directions the logits vary along, conditioning ``u`` on them: nodes ``u_j`` with weights
-   ``omega_j`` and a shared residual covariance ``P_res = P - G G^T`` (``G G^T`` the part of ``P``
-   along those directions, so the nodes' mixture has exactly mean ``mu`` and covariance ``P``);
-3. per node j and mode k the affine Gaussian prediction ``N(A_k u_j + b_k, A_k P_res A_k^T + Q_k)``
-   with weight ``omega_j pi_k(u_j)``; the mixture of all (j, k) is moment-matched to one Gaussian
-   (its exact mean and covariance) and mapped back to metres and m/s in the world frame.
-
-Approximations, stated:
-
-- *The previous mode.* ``z_t`` depends on ``z_{t-1}`` (stationary and recurrent kinds), but a slot's
-  belief carries no mode. ``z_{t-1}`` is taken to follow the *stationary distribution of the mode
-  chain frozen at* ``x_{t-1}``: ``rho(u)`` with ``rho(u) T(u) = rho(u)``, ``T(u)_ij = p(z_t = j | z_{t-1} = i, u)``.
-  Then ``z_t`` follows ``rho(u)`` too, so ``pi(u) = rho(u)``. For ``recurrent_only`` this is exact
-  (the rows of ``T(u)`` are equal, ``pi(u) = softmax(R u + r)``); for ``stationary`` it is the chain's
-  stationary distribution, the same at every state; for ``recurrent`` it depends on ``u``. The cost:
-  the mode is forgotten at every step, so a sticky chain's persistence (a pedestrian that was
-  walking keeps walking) acts only through the state (its velocity), never through a remembered mode.
-- *The softmax's expectation.* The logits vary with ``u`` only along ``R - mean_k R`` (rank <= K - 1);
-  the quadrature covers the two principal directions of the logits' covariance under ``P``, so
-  for K <= 3 modes only the Gauss-Hermite error remains (``points_per_axis`` nodes per axis,
-  smooth integrands: small), while for K > 3 the logits' variation in the remaining directions is
-  evaluated at its conditional mean.
-- *One Gaussian.* The prediction is a mixture; it is moment-matched (the slot filter moment-matches
-  every step anyway, assumed-density filtering).
-
-The frame (translation and rotation). The fit put every agent at the origin, heading along +x, at
-its first step; slots live in world coordinates, and one :class:`SLDSDynamics` serves every slot
-with *one* frame: ``origin`` [2] (the world point that is the model frame's origin, metres) and
-``heading`` (radians, the world direction of the model frame's +x axis). The choice of frame is
-immaterial only for dynamics that are invariant under it: translation invariance needs every
-``A_k[:, :2] = [I; 0]`` (a position offset passes through unchanged) and logits that ignore position
-(``R[:, :2]`` the same in every row); rotation invariance needs ``A_k`` and ``Q_k`` that commute with
-the rotation of position and velocity together and logits that ignore the state altogether. A fitted
-model is neither in general: terms in position are evaluated at ``s - origin`` (a slot far from
-``origin`` sits where the fit may have seen no agent), and the fit's preferred direction of motion
-(+x of the egocentric frames) is imposed along ``heading``, although a hidden pedestrian's heading is
-unknown. Choose the frame for the scene (e.g. ``origin`` at the occluded region, ``heading`` along the
-sidewalk), or fit on translation-free features. The fit's time step must be the scene's
-(:class:`~navsds.models.slds.SLDSParams` carries none, so nothing can check it).
+The rSLDS works on the kinematic state ``s = (x, y, vx, vy)`` (metres, m/s) divided by a per-dimension
+``scale``, in an agent's egocentric frame (as :func:`~navsds.inference.slds_fit.fit_kinematic_slds`
+fits it). One step of :meth:`SLDSSlotDynamics.predict`: the belief ``N(s)`` is mapped to the model's
+frame and units; the next mode's probabilities (the transitions part's ``mode_probabilities``: the
+previous mode drawn from the stationary distribution of the chain frozen at the state) are integrated
+over the belief by a 2-D Gauss-Hermite rule on the directions the logits vary along; each node and
+mode predicts an affine Gaussian; the mixture is moment-matched to one Gaussian and mapped back.
+The approximations (the forgotten mode, the softmax's expectation, one Gaussian) and the frame's
+meaning are in :doc:`/models/slds`. The fit's time step must be the scene's
+(:class:`~navsds.models.slds_params.SLDSParams` carries none, so nothing can check it).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -63,14 +25,11 @@ import numpy as np
 import numpyro.distributions as dist
 
 from navsds.models.association import ConstantVelocity
-from navsds.models.slds import SLDSParams, TransitionKind
+from navsds.models.slds_params import SLDSParams
+from navsds.models.slds_transitions import RecurrentTransitions, SLDSTransitions
 from navsds.numerics.quadrature import gauss_hermite
 
-if TYPE_CHECKING:  # the evaluation layer builds on models, never the other way round at run time
-    from navsds.evaluation.predictors import SLDSFitted
-
 STATE_DIM = 4
-_KINDS = ("stationary", "recurrent", "recurrent_only")
 #: Floor of the quadrature directions' variances, in units of the largest one times the dtype's
 #: epsilon: a direction the belief does not spread along (a point mass, a rank-deficient logit map)
 #: gets its nodes at the mean instead of 0 / 0, and the rounding of a near-zero variance (about eps
@@ -80,29 +39,6 @@ _FLOOR_EPS = 16.0
 
 # --------------------------------------------------------------------------------------------------
 # Pure functions (scaled model units)
-
-
-def stationary_distribution(trans: jax.Array) -> jax.Array:
-    """[..., K] the stationary distribution ``rho`` of row-stochastic ``trans`` [..., K, K]
-    (``rho trans = rho``, ``sum rho = 1``), by one linear solve ``rho (I - trans + 1 1^T) = 1^T``
-    (nonsingular iff the distribution is unique, e.g. whenever every entry is positive)."""
-    k = trans.shape[-1]
-    system = jnp.swapaxes(jnp.eye(k, dtype=trans.dtype) - trans + 1.0, -1, -2)
-    rho = jnp.linalg.solve(system, jnp.ones((*trans.shape[:-1], 1), trans.dtype))[..., 0]
-    rho = jnp.maximum(rho, 0.0)  # rounding can leave -1e-17 on a mode of probability ~0
-    return rho / jnp.sum(rho, axis=-1, keepdims=True)
-
-
-def mode_probabilities(params: SLDSParams, kind: TransitionKind, u: jax.Array) -> jax.Array:
-    """[..., K] ``pi(u)``: the next mode's probabilities at scaled state ``u`` [..., D] with the previous
-    mode drawn from the stationary distribution of the chain frozen at ``u`` (module docstring)."""
-    if kind == "stationary":
-        rho = stationary_distribution(jax.nn.softmax(params.trans_logits, axis=-1))
-        return jnp.broadcast_to(rho, (*u.shape[:-1], rho.shape[-1]))
-    rec = u @ params.R.T + params.r  # [..., K]
-    if kind == "recurrent_only":
-        return jax.nn.softmax(rec, axis=-1)
-    return stationary_distribution(jax.nn.softmax(params.trans_logits + rec[..., None, :], axis=-1))
 
 
 def logit_directions(weights: jax.Array, cov: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -148,13 +84,13 @@ def quadrature_nodes(
 
 
 def predict_scaled(
-    params: SLDSParams, kind: TransitionKind, mean: jax.Array, cov: jax.Array, points_per_axis: int
+    params: SLDSParams, transitions: SLDSTransitions, mean: jax.Array, cov: jax.Array, points_per_axis: int
 ) -> tuple[jax.Array, jax.Array]:
     """One step of the rSLDS from ``N(mean [..., D], cov [..., D, D])`` in scaled model units,
     moment-matched to one Gaussian (module docstring, steps 2-3): (mean [..., D], cov [..., D, D])."""
     directions, variances = logit_directions(params.R, cov)
     nodes, log_w, resid = quadrature_nodes(mean, cov, directions, variances, points_per_axis)
-    weights = jnp.exp(log_w)[:, None] * mode_probabilities(params, kind, nodes)  # [..., J, K]
+    weights = jnp.exp(log_w)[:, None] * transitions.mode_probabilities(params, nodes)  # [..., J, K]
     means = jnp.einsum("kde,...je->...jkd", params.A, nodes) + params.b  # [..., J, K, D]
     covs = params.A @ resid[..., None, :, :] @ jnp.swapaxes(params.A, -1, -2) + params.Q  # [..., K, D, D]
     out_mean = jnp.einsum("...jk,...jkd->...d", weights, means)
@@ -163,16 +99,6 @@ def predict_scaled(
         "...jk,...jkd,...jke->...de", weights, centred, centred
     )
     return out_mean, 0.5 * (out_cov + jnp.swapaxes(out_cov, -1, -2))
-
-
-def fold_emission_offset(params: SLDSParams) -> SLDSParams:
-    """Parameters of a latent-state fit with identity emissions ``y = x + d + noise``, rewritten on
-    ``y - noise = x + d`` (the scaled kinematic state): ``b_k + (I - A_k) d`` and ``r - R d``.
-    The emission noise (measurement noise of the fit's tracks) is left out: a slot's state is the
-    pedestrian's own."""
-    d = params.d
-    b = params.b + d - np.einsum("kij,j->ki", params.A, d)
-    return params._replace(b=b, r=params.r - params.R @ d)
 
 
 def _block_rotation(heading: float) -> np.ndarray:
@@ -187,15 +113,16 @@ def _block_rotation(heading: float) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
-class SLDSDynamics:
-    """A fitted rSLDS over ``(x, y, vx, vy)`` as slot dynamics (module docstring: frame and approximations).
+class SLDSSlotDynamics:
+    """A fitted rSLDS over ``(x, y, vx, vy)`` as slot dynamics (module docstring; the frame and the
+    approximations: :doc:`/models/slds`).
 
     Attributes:
         params: the rSLDS's point parameters in scaled model units (D = 4; K modes). Read: A, b, Q
             [K, 4, 4] / [K, 4] / [K, 4, 4], trans_logits [K, K], R [K, 4], r [K]; the initial-state
             and emission fields are carried but unused. Held as read-only float64 numpy arrays.
         scale: [4] the per-dimension scale the fit divided the state by (metres, metres, m/s, m/s).
-        kind: the transitions' kind ("stationary", "recurrent", "recurrent_only").
+        transitions: the fit's transitions part (its ``mode_probabilities`` weigh the modes).
         velocity_std: m/s, prior spread of an unseen pedestrian's velocity in :meth:`initial` (mean 0).
         origin: [2] metres, the world point that is the model frame's origin.
         heading: radians, the world direction of the model frame's +x axis.
@@ -207,7 +134,7 @@ class SLDSDynamics:
 
     params: SLDSParams
     scale: Sequence[float]
-    kind: TransitionKind = "recurrent"
+    transitions: SLDSTransitions = field(default_factory=RecurrentTransitions)
     velocity_std: float = 1.0
     origin: Sequence[float] = (0.0, 0.0)
     heading: float = 0.0
@@ -215,23 +142,28 @@ class SLDSDynamics:
     state_dim: int = field(default=STATE_DIM, init=False)
 
     def __post_init__(self) -> None:
-        if self.kind not in _KINDS:
-            raise ValueError(f"SLDSDynamics.kind must be one of {_KINDS}, got {self.kind!r}")
-        object.__setattr__(self, "params", _checked_params(self.params, self.kind))
+        if not isinstance(self.transitions, SLDSTransitions):
+            raise ValueError(
+                f"SLDSSlotDynamics.transitions must be a transitions part (RecurrentTransitions, ...), "
+                f"got {self.transitions!r}"
+            )
+        object.__setattr__(self, "params", _checked_params(self.params, self.transitions))
         scale = np.asarray(self.scale, dtype=np.float64)
         if scale.shape != (STATE_DIM,):
-            raise ValueError(f"SLDSDynamics.scale must have shape ({STATE_DIM},), got {scale.shape}")
+            raise ValueError(f"SLDSSlotDynamics.scale must have shape ({STATE_DIM},), got {scale.shape}")
         if not (np.all(np.isfinite(scale)) and np.all(scale > 0)):
-            raise ValueError(f"SLDSDynamics.scale must be positive and finite, got {scale}")
+            raise ValueError(f"SLDSSlotDynamics.scale must be positive and finite, got {scale}")
         origin = np.asarray(self.origin, dtype=np.float64)
         if origin.shape != (2,) or not np.all(np.isfinite(origin)):
-            raise ValueError(f"SLDSDynamics.origin must be 2 finite numbers (metres), got {self.origin}")
+            raise ValueError(f"SLDSSlotDynamics.origin must be 2 finite numbers (metres), got {self.origin}")
         if not np.isfinite(self.heading):
-            raise ValueError(f"SLDSDynamics.heading must be finite, got {self.heading}")
+            raise ValueError(f"SLDSSlotDynamics.heading must be finite, got {self.heading}")
         if not self.velocity_std > 0:
-            raise ValueError(f"SLDSDynamics.velocity_std must be positive, got {self.velocity_std}")
+            raise ValueError(f"SLDSSlotDynamics.velocity_std must be positive, got {self.velocity_std}")
         if int(self.points_per_axis) != self.points_per_axis or self.points_per_axis < 2:
-            raise ValueError(f"SLDSDynamics.points_per_axis must be an integer >= 2, got {self.points_per_axis}")
+            raise ValueError(
+                f"SLDSSlotDynamics.points_per_axis must be an integer >= 2, got {self.points_per_axis}"
+            )
         object.__setattr__(self, "scale", tuple(float(v) for v in scale))
         object.__setattr__(self, "origin", tuple(float(v) for v in origin))
         object.__setattr__(self, "heading", float(self.heading))
@@ -241,34 +173,37 @@ class SLDSDynamics:
     @classmethod
     def from_fitted(
         cls,
-        fitted: SLDSFitted,
+        fitted: Any,
         *,
         velocity_std: float = 1.0,
         origin: Sequence[float] = (0.0, 0.0),
         heading: float = 0.0,
         points_per_axis: int = 5,
-    ) -> SLDSDynamics:
-        """From the result of :class:`~navsds.evaluation.predictors.SLDSPredictor`'s ``fit``: its parameters,
-        transition kind and state scale. A latent-state fit (identity emissions) is rewritten on the
-        kinematic state (:func:`fold_emission_offset`); general emissions have no kinematic state.
+    ) -> SLDSSlotDynamics:
+        """From a fit of the kinematic state: anything with ``model`` (the
+        :class:`~navsds.models.slds.SLDS`), ``params`` and ``scale`` [4], such as
+        :class:`~navsds.inference.slds_fit.SLDSFitted`. A latent-state fit is rewritten on the
+        kinematic state by its emissions part (``in_observation_frame``: identity emissions only).
 
         Raises:
-            ValueError: the fit's state is not 4-D, or its emissions are not the identity.
+            ValueError: the fit's state is not 4-D, its transitions take inputs, or its latent state
+                is not the observation.
         """
-        model = fitted.guide.model
+        model = fitted.model
         if model.latent_dim != STATE_DIM:
             raise ValueError(f"fitted: the rSLDS state has {model.latent_dim} dims, the kinematic state {STATE_DIM}")
         if fitted.params.W is not None:
             raise ValueError("fitted: input-driven transitions; the slots have no inputs to drive them")
         params = jax.tree_util.tree_map(lambda v: np.asarray(v, dtype=np.float64), fitted.params)
         if model.emissions is not None:
-            if model.emissions.kind != "identity":
-                raise ValueError("fitted: general emissions; its latent state is not the kinematic state")
-            params = fold_emission_offset(params)
+            try:
+                params = model.emissions.in_observation_frame(params)
+            except ValueError as err:
+                raise ValueError(f"fitted: {err}") from None
         return cls(
             params,
             fitted.scale,
-            model.transitions.kind,
+            model.transitions,
             velocity_std=velocity_std,
             origin=origin,
             heading=heading,
@@ -304,7 +239,7 @@ class SLDSDynamics:
         to_model, to_world, shift = self._frame(dtype)
         u = (mean - shift) @ to_model.T
         p = to_model @ cov @ to_model.T
-        u_next, p_next = predict_scaled(self._params(dtype), self.kind, u, p, self.points_per_axis)
+        u_next, p_next = predict_scaled(self._params(dtype), self.transitions, u, p, self.points_per_axis)
         cov_next = to_world @ p_next @ to_world.T
         return shift + u_next @ to_world.T, 0.5 * (cov_next + jnp.swapaxes(cov_next, -1, -2))
 
@@ -316,7 +251,7 @@ class SLDSDynamics:
         to_model, to_world, shift = self._frame(dtype)
         par = self._params(dtype)
         u = (state - shift) @ to_model.T
-        probs = mode_probabilities(par, self.kind, u)  # [..., K]
+        probs = self.transitions.mode_probabilities(par, u)  # [..., K]
         loc = shift + (jnp.einsum("kde,...e->...kd", par.A, u) + par.b) @ to_world.T  # [..., K, 4]
         cov = to_world @ par.Q @ to_world.T  # [K, 4, 4]
         comps = dist.MultivariateNormal(loc, covariance_matrix=0.5 * (cov + jnp.swapaxes(cov, -1, -2)))
@@ -326,10 +261,12 @@ class SLDSDynamics:
 
     def _key(self) -> tuple:
         arrays = tuple((a.shape, a.tobytes()) for a in jax.tree_util.tree_leaves(self.params))
-        return (arrays, self.scale, self.kind, self.velocity_std, self.origin, self.heading, self.points_per_axis)
+        return (
+            arrays, self.scale, self.transitions, self.velocity_std, self.origin, self.heading, self.points_per_axis
+        )
 
     def __eq__(self, other: object) -> bool:
-        return isinstance(other, SLDSDynamics) and self._key() == other._key()
+        return isinstance(other, SLDSSlotDynamics) and self._key() == other._key()
 
     def __hash__(self) -> int:
         return hash(self._key())
@@ -338,19 +275,19 @@ class SLDSDynamics:
 def _check_state(mean: jax.Array, cov: jax.Array | None = None) -> None:
     """Shapes only (static under jit): ``mean`` [..., 4], ``cov`` [..., 4, 4]."""
     if mean.shape[-1:] != (STATE_DIM,):
-        raise ValueError(f"SLDSDynamics: the state must be [..., {STATE_DIM}], got shape {mean.shape}")
+        raise ValueError(f"SLDSSlotDynamics: the state must be [..., {STATE_DIM}], got shape {mean.shape}")
     if cov is not None and cov.shape[-2:] != (STATE_DIM, STATE_DIM):
-        raise ValueError(f"SLDSDynamics: the covariance must be [..., 4, 4], got shape {cov.shape}")
+        raise ValueError(f"SLDSSlotDynamics: the covariance must be [..., 4, 4], got shape {cov.shape}")
 
 
-def _checked_params(params: SLDSParams, kind: TransitionKind) -> SLDSParams:
+def _checked_params(params: SLDSParams, transitions: SLDSTransitions) -> SLDSParams:
     """``params`` as read-only float64 numpy arrays, with clear errors naming the field for wrong
-    shapes, non-finite values, a covariance Q_k that is not positive definite, and a stationary
-    chain without a unique stationary distribution."""
+    shapes, non-finite values, a covariance Q_k that is not positive definite, and transition logits
+    the transitions part cannot weigh modes with (``check_mode_logits``)."""
     if not isinstance(params, SLDSParams):
-        raise ValueError(f"SLDSDynamics.params must be SLDSParams, got {type(params).__name__}")
+        raise ValueError(f"SLDSSlotDynamics.params must be SLDSParams, got {type(params).__name__}")
     if params.W is not None:
-        raise ValueError("SLDSDynamics.params.W: input-driven transitions; the slots have no inputs to drive them")
+        raise ValueError("SLDSSlotDynamics.params.W: input-driven transitions; the slots have no inputs to drive them")
     arrays = {}
     for name, value in zip(params._fields, params, strict=True):
         if value is None:
@@ -364,22 +301,15 @@ def _checked_params(params: SLDSParams, kind: TransitionKind) -> SLDSParams:
     for name, shape in shapes.items():
         if arrays[name].shape != shape or k < 1:
             raise ValueError(
-                f"SLDSDynamics.params.{name} must have shape {shape} (K modes, D = {d}: the kinematic state "
+                f"SLDSSlotDynamics.params.{name} must have shape {shape} (K modes, D = {d}: the kinematic state "
                 f"x, y, vx, vy), got {arrays[name].shape}"
             )
     for name in shapes:
-        arr = arrays[name]
-        # a stationary chain's log P may hold -inf (a transition of probability 0); nothing else may
-        allowed = np.isfinite(arr) | ((arr == -np.inf) & (name == "trans_logits" and kind == "stationary"))
-        if not np.all(allowed):
-            raise ValueError(f"SLDSDynamics.params.{name} has a non-finite value")
+        if name == "trans_logits":
+            transitions.check_mode_logits(arrays[name], "SLDSSlotDynamics.params.trans_logits")
+        elif not np.all(np.isfinite(arrays[name])):
+            raise ValueError(f"SLDSSlotDynamics.params.{name} has a non-finite value")
     for j, q in enumerate(arrays["Q"]):
         if not np.allclose(q, q.T, rtol=1e-9, atol=1e-12) or np.any(np.linalg.eigvalsh(q) <= 0):
-            raise ValueError(f"SLDSDynamics.params.Q[{j}] is not a symmetric positive-definite covariance")
-    if kind == "stationary":
-        trans = np.exp(arrays["trans_logits"] - np.max(arrays["trans_logits"], axis=1, keepdims=True))
-        trans /= trans.sum(axis=1, keepdims=True)
-        # the system of stationary_distribution is singular iff the stationary distribution is not unique
-        if not np.linalg.cond((np.eye(k) - trans + 1.0).T) < 1e12:
-            raise ValueError("SLDSDynamics.params.trans_logits: the mode chain has no unique stationary distribution")
+            raise ValueError(f"SLDSSlotDynamics.params.Q[{j}] is not a symmetric positive-definite covariance")
     return SLDSParams(**arrays)
