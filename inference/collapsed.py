@@ -1,27 +1,15 @@
-"""SVI on an :class:`~navsds.models.slds.SLDS` with the discrete states summed out exactly.
+"""SVI on an :class:`~navsds.models.slds.SLDS` with the discrete states summed out exactly: the
+forward algorithm's log likelihood of the observed-state model (:func:`observed_log_likelihood`),
+the same joint as a model without enumeration (:class:`CollapsedSLDS`; the ARHMM
+:class:`MarginalARHMM`), and a structured guide for it (:func:`chain_guide`, :func:`fit_collapsed_svi`).
 
-numpyro 0.22's ``TraceEnum_ELBO`` cannot sum out a ``scan``-enumerated z (it never eliminates the
-Markov time dimension and returns a wrong value; see :mod:`navsds.models.slds`), so the SLDS's own
-program cannot be fitted by enumerated SVI. :class:`CollapsedSLDS` is the same joint density written
-so that no enumeration is needed: the SLDS's parameter sites (the same names and priors), the
-continuous path ``<name>/x`` [B, T, D] of the latent-state model (under a flat base measure: the
-collapsed model is for inference, not for sampling; sample from the SLDS itself), and one factor
-``<name>/log_lik`` holding log p(x, y | θ) = log Σ_z p(z, x | θ) + log p(y | x, θ), the sum over z
-by the forward algorithm (:func:`~navsds.inference.guides.slds.observed_log_likelihood`). For the
-observed-state model (the ARHMM) there is no x site and the factor is log p(x | θ).
-
-:func:`chain_guide` is the structured guide the SLDS calls for: a Delta at point parameters (MAP of
-θ, numpyro's ``AutoDelta`` written out) and, over the whole path x, a Gaussian Markov chain per sequence
-(:class:`~navsds.inference.guides.slds.GaussianChain`: mean [B, T, D] and a block-bidiagonal factor of
-its precision, so the chain's correlations between neighbouring steps are kept). Started from an
-:class:`~navsds.inference.guides.slds.SLDSGuide` state (its initialisation, or a Laplace-EM fit),
-it is fitted by plain ``Trace_ELBO``: every draw of x is scored with z summed out exactly. The
-resulting ELBO, E_q(x)[log p(y, x | θ)] + H[q(x)] + log p(θ), bounds the same log p(y, θ) as the
-Laplace-EM guide's, and at the same q(x) it is the larger one (z exact instead of mean field; tested).
-
-Padded steps (``mask`` False; trailing padding only, as in :func:`~navsds.models.slds.check_sequences`'s
-callers) carry no data: the model puts an N(0, I) ghost on their x, which the guide holds at
-exactly N(0, I), independent of the valid steps, so the ghosts cancel in every draw's ELBO.
+Why not numpyro's enumeration: 0.22's ``TraceEnum_ELBO`` never eliminates the Markov time dimension
+of a ``scan``-enumerated site and returns a wrong value (:doc:`/models/slds`), so the SLDS's own
+program cannot be fitted by enumerated SVI. The collapsed model keeps the SLDS's parameter sites
+(names and priors), the latent path ``<name>/x`` [B, T, D] under a flat base measure (it is for
+inference, not for sampling), and one factor ``<name>/log_lik`` = log p(x, y | θ), z summed out by
+the forward algorithm. Padded steps (trailing padding only) carry an N(0, I) ghost on x, which the
+guide holds at exactly N(0, I), so the ghosts cancel in every draw's ELBO.
 """
 
 from __future__ import annotations
@@ -39,10 +27,28 @@ from numpyro import handlers
 from numpyro.infer import SVI, Trace_ELBO
 from numpyro.infer.svi import SVIRunResult
 
-from navsds.inference.guides.slds import GaussianChain, SLDSState, _mask, observed_log_likelihood
-from navsds.inference.lds import BlockCholesky
-from navsds.models.slds import SLDS, SLDSParams, check_input_shape, emission_log_lik
+from navsds.inference.guides.laplace_em import SLDSState, _clean_inputs, _mask
+from navsds.inference.hmm import forward_filter
+from navsds.inference.lds import BlockCholesky, GaussianChain
+from navsds.models.slds import SLDS, check_input_shape
+from navsds.models.slds_params import SLDSParams
 from navsds.numerics.constants import LOG_2PI
+
+
+def observed_log_likelihood(
+    model: SLDS, params: SLDSParams, x: jax.Array, mask: jax.Array | None = None, inputs: jax.Array | None = None
+) -> jax.Array:
+    """[B] exact log p(x | params) of the observed-state variant (recurrent ARHMM), z summed out by
+    the forward algorithm; ``x`` [B, T, D], ``mask`` [B, T], ``inputs`` [B, T, M] (input-driven
+    transitions only)."""
+    valid = _mask(x, mask)
+    u = _clean_inputs(inputs, valid)
+
+    def one(xb, v, ub):
+        lik = jnp.where(v[:, None], model.dynamics.log_lik(params, xb), 0.0)
+        return forward_filter(params.log_init, model.transitions.log_probs(params, xb, ub), lik, v)[0]
+
+    return jax.vmap(one)(x, valid, u)
 
 
 def _log_likelihood_impl(slds: SLDS, params, obs, mask, inputs, x):
@@ -51,7 +57,7 @@ def _log_likelihood_impl(slds: SLDS, params, obs, mask, inputs, x):
     valid = _mask(x, mask)
     w = valid.astype(x.dtype)
     lik = observed_log_likelihood(slds, params, x, valid, inputs)
-    emit = jnp.sum(w * jax.vmap(lambda xb, yb: emission_log_lik(params, xb, yb))(x, obs), axis=1)
+    emit = jnp.sum(w * jax.vmap(lambda xb, yb: slds.emissions.log_lik(params, xb, yb))(x, obs), axis=1)
     ghost = -0.5 * jnp.sum((1.0 - w)[..., None] * (x**2 + LOG_2PI), axis=(1, 2))
     return lik + emit + ghost
 
@@ -103,7 +109,7 @@ class CollapsedSLDS:
         if self.slds.observed_state != (x is None):
             raise ValueError("CollapsedSLDS.log_likelihood: the path x is for the latent-state model, and it needs it")
         # jitted: numpyro runs a model eagerly once to set up SVI and NUTS, and an eager forward
-        # algorithm compiles op by op (~20 s on 2 CPU cores); inside another jit this one is inlined
+        # algorithm compiles op by op (tens of seconds); inside another jit this one is inlined
         return _log_likelihood(self.slds, params, obs, mask, inputs, x)
 
     def __call__(self, obs: jax.Array, mask: jax.Array | None = None, inputs: jax.Array | None = None) -> None:
@@ -119,6 +125,22 @@ class CollapsedSLDS:
             x = numpyro.sample(self.x_site, base)
             log_lik = -base.log_prob(x)
         numpyro.factor(f"{self.name}/log_lik", log_lik + jnp.sum(self.log_likelihood(p, obs, mask, inputs, x)))
+
+
+@dataclass(frozen=True)
+class MarginalARHMM(CollapsedSLDS):
+    """The observed-state SLDS ``slds`` with z summed out (a :class:`CollapsedSLDS` of an ARHMM): its
+    parameter sites (the SLDS's own names and priors), then one factor ``<name>/log_lik`` =
+    Σ_b log p(x_b | θ) by the forward algorithm. Its log joint equals the SLDS's log p(x, θ) with z
+    enumerated, so every algorithm (SVI's ``Trace_ELBO``, NUTS, MAP-EM) scores the same number.
+
+    Called as ``model(obs, mask)``: ``obs`` [B, T, D] the states, ``mask`` [B, T] bool (True = valid;
+    trailing padding only) or None.
+    """
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.slds, SLDS) or not self.slds.observed_state:
+            raise ValueError("slds must be an observed-state SLDS (emissions=None): the ARHMM over the measured state")
 
 
 def _triangular(raw: jax.Array) -> jax.Array:
@@ -155,7 +177,7 @@ def _parameter_sites(model: CollapsedSLDS, values: Mapping[str, jax.Array]) -> d
 
 def chain_guide(model: CollapsedSLDS, state: SLDSState, mask: jax.Array | None = None):
     """The structured guide of ``model`` (module docstring), started at ``state`` (an
-    :class:`~navsds.inference.guides.slds.SLDSGuide` state of the same data: its point parameters and,
+    :class:`~navsds.inference.guides.laplace_em.SLDSGuide` state of the same data: its point parameters and,
     for the latent model, its q(x)). ``mask`` [B, T]: the data's valid steps (the guide pins the
     padded ones to the N(0, I) ghost). Returns a callable with the model's signature.
 
@@ -209,9 +231,8 @@ def fit_collapsed_svi(
     (``svi.evaluate``, ``svi.guide``).
 
     The default optimiser is Adam with a step decaying exponentially from 0.02 to 0.0005 over the run:
-    on a two-state rSLDS (12 sequences x 30 steps, from the Laplace-EM initialisation) a constant 0.01
-    stalled 0.07 nats per step below 20 Laplace-EM sweeps after 4000 steps (gradient noise: a
-    constant 0.03 stalled lower still), the decaying step with 4 particles passed them after 3000."""
+    a constant step stalls below Laplace-EM's fit on gradient noise, the decaying one with 4
+    particles passes it (bench/README.md)."""
     if num_steps < 1:
         raise ValueError(f"num_steps must be >= 1, got {num_steps}")
     if num_particles < 1:
@@ -221,10 +242,10 @@ def fit_collapsed_svi(
     elbo = Trace_ELBO(num_particles=num_particles, vectorize_particles=True)
     svi = SVI(model, chain_guide(model, state, mask), optimizer, elbo)
     # one compiled program: run eagerly (as svi.run does), the set-up's one pass through the model and
-    # the guide compiles every operation on its own (~17 s of a 25 s set-up on 2 CPU cores)
+    # the guide compiles every operation on its own, most of the set-up's time
     start = jax.jit(svi.init)(rng_key, obs, mask, inputs)
     result = svi.run(rng_key, num_steps, obs, mask, inputs, progress_bar=progress_bar, init_state=start)
     return result, svi
 
 
-__all__ = ["CollapsedSLDS", "chain_guide", "fit_collapsed_svi"]
+__all__ = ["CollapsedSLDS", "MarginalARHMM", "chain_guide", "fit_collapsed_svi", "observed_log_likelihood"]

@@ -1,42 +1,9 @@
 """Prediction with an :class:`~navsds.models.slds.SLDS` at point parameters: condition on each agent's
-first C steps, then sample futures from the model.
-
-1. :func:`context_posterior`: the belief over (z_C, x_C) at each agent's last valid context step.
-
-   - Observed-state model (``emissions=None``, the recurrent ARHMM): exact. x_C is the observation
-     (covariance 0) and q(z_C) = p(z_C | x_{1:C}) is the forward filter of :mod:`navsds.inference.hmm`
-     on the model's own potentials (:func:`~navsds.models.slds.transition_log_probs`,
-     :func:`~navsds.models.slds.dynamics_log_lik`). With C = 1 there is no transition: the model
-     scores x_1 by the per-state initial distribution, so p(z_1 | x_1) ∝ pi0(z) N(x_1 | mu0_z, Q0_z).
-   - Latent model: ``num_sweeps`` E-steps of the Laplace-EM guide (:class:`SLDSGuide` with
-     ``fixed_params=True``, from :meth:`SLDSGuide.init_from_params`) on the context alone; q(z_C) and
-     q(x_C) = N(mean, cov) are its marginals at the last valid step. There the smoothed marginal is
-     the filtered one (no later data), so with one state it is the Kalman filter at C. The guide is
-     mean field, q(z) q(x), so z_C and x_C are independent under it and :func:`sample_futures`
-     draws them independently: that follows the guide, it is not an extra approximation.
-
-2. :func:`sample_futures`: per agent and sample, z_C ~ q(z_C), x_C ~ N(mean, cov), then for
-   h = 1..H the model's own step (:func:`~navsds.models.slds.sample_step`: z_t from the
-   stationary / recurrent / recurrent-only transitions given (z_{t-1}, x_{t-1}),
-   x_t = A_z x_{t-1} + b_z + N(0, Q_z)) and y_t = C x_t + d (+ N(0, diag(obs_var))). One
-   ``lax.scan`` over the horizon, batched over [agents, samples], jit-compiled once
-   per shape (horizon and num_samples are static).
-
-3. :func:`predict`: both, with futures aligned to the end of the context window (see ``gap``).
-
-Input-driven transitions (``Transitions(input_dim=M)``) need the inputs of every step they switch:
-the context's (``inputs`` [A, C, M] of :func:`context_posterior`, shifted with each agent's valid run)
-and the future's (:func:`predict` takes the window's ``inputs`` [A, C + H, M]; :func:`sample_futures`
-the rollout's, per agent from the step after its posterior's).
-
-Masks (``mask`` [A, C], True = valid) are for agents that appear late or vanish early inside the
-context window: each agent's valid steps are shifted to the front (a track starts at its first valid
-step, as the model's t = 0), the posterior is at its last valid step c_a, and :func:`predict`
-propagates the model through the C - 1 - c_a missing steps at the end of the window, so that for
-every agent the h-th future step is window step C - 1 + h (y_{C+h} in 1-based steps). Gaps inside
-an agent's valid run are refused: neither the exact filter nor the guide can condition across a
-missing state. All checks are host side (before any compilation), so :func:`context_posterior` and
-:func:`predict` take concrete arrays, not tracers.
+first C steps (:func:`context_posterior`: the exact forward filter for the observed state, E-steps of
+the Laplace-EM guide otherwise), then roll the model's own step forward (:func:`sample_futures`);
+:func:`predict` does both, every agent's futures aligned to the end of the context window. Masks
+(leading and trailing padding), inputs of input-driven transitions and the alignment are described
+in :doc:`/models/slds`. All checks are host side, before any compilation: pass concrete arrays.
 """
 
 from __future__ import annotations
@@ -50,17 +17,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from navsds.inference.guides.slds import SLDSGuide
+from navsds.inference.guides.laplace_em import SLDSGuide
 from navsds.inference.hmm import forward_filter
-from navsds.models.slds import (
-    SLDS,
-    SLDSParams,
-    check_input_shape,
-    check_inputs,
-    dynamics_log_lik,
-    sample_step,
-    transition_log_probs,
-)
+from navsds.models.slds import SLDS, check_input_shape, check_inputs, sample_step
+from navsds.models.slds_params import SLDSParams
 from navsds.numerics import flat_random
 
 
@@ -196,12 +156,10 @@ def _prepare_context(model: SLDS, context, mask, inputs=None) -> _Context:
 
 @partial(jax.jit, static_argnames=("model",))
 def _observed_posterior(model: SLDS, params: SLDSParams, x: jax.Array, valid: jax.Array, last: jax.Array, u=None):
-    kind = model.transitions.kind
-
     def one(xa, va, la, ua):
-        lik = jnp.where(va[:, None], dynamics_log_lik(params, xa), 0.0)
+        lik = jnp.where(va[:, None], model.dynamics.log_lik(params, xa), 0.0)
         # trailing padding: the filter carries its belief unchanged, so the last row is at the last valid step
-        _, log_filtered = forward_filter(params.log_init, transition_log_probs(params, kind, xa, ua), lik, va)
+        _, log_filtered = forward_filter(params.log_init, model.transitions.log_probs(params, xa, ua), lik, va)
         return jnp.exp(log_filtered[-1]), xa[la]
 
     z_probs, x_last = jax.vmap(one)(x, valid, last, u)
@@ -281,7 +239,6 @@ def _sample(
     # every draw is batched over [A, S] from one key per step (a vmap over per-agent keys gives the
     # same distribution, but a vmapped threefry compiles for seconds per call site), and flat
     # (threefry compiles several times faster for 1-d shapes)
-    kind = model.transitions.kind
     num_agents, d = x_mean.shape
     batch = (num_agents, num_samples)
     # a square root that also takes singular (e.g. zero, observed) covariances
@@ -300,7 +257,7 @@ def _sample(
     def step(carry, step_data):
         key_t, u_t = step_data  # u_t [A, M] or None: every sample of an agent sees its input
         k_dyn, k_obs = jax.random.split(key_t)
-        z, x = sample_step(k_dyn, params, kind, *carry, None if u_t is None else u_t[:, None, :])
+        z, x = sample_step(k_dyn, params, model.transitions, *carry, None if u_t is None else u_t[:, None, :])
         if model.observed_state:
             y = x
         else:

@@ -7,14 +7,16 @@ A Gaussian chain x_0..x_{T-1} in R^D with a Markov precision matrix J (T D x T D
 block tridiagonal: ``diag`` [T, D, D] (J_{t,t}) and ``lower`` [T-1, D, D] (J_{t+1,t}). Its Cholesky
 factor L (J = L L^T, L lower block-bidiagonal) is computed by one forward scan, the same recursion as
 an information-form Kalman filter, so every operation is O(T D^3) instead of the dense O(T^3 D^3).
+:class:`GaussianChain` is the numpyro distribution of a batch of such chains.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpyro.distributions as dist
 from jax.scipy.linalg import cho_solve
 
 from navsds.numerics import flat_random
@@ -234,3 +236,44 @@ def kalman_smoother(chain: LinearGaussianChain, y: jax.Array, mask: jax.Array | 
     mean = jnp.concatenate([sm, f_mean[-1:]], axis=0)
     cov = jnp.concatenate([sc, f_cov[-1:]], axis=0)
     return SmootherResult(total, f_mean, f_cov, mean, cov, cross)
+
+
+class GaussianChain(dist.Distribution):
+    """Gaussian Markov chains with block-tridiagonal precision J = L L^T, one per sequence: mean
+    [B, T, D] and factor ``chol`` (:class:`BlockCholesky` with a leading [B]). Values are [B, T, D], or
+    [T, B, D] with ``time_first`` (the layout of a scanned numpyro site). One event: the whole batch."""
+
+    arg_constraints: ClassVar[dict] = {}
+    support = dist.constraints.real
+
+    def __init__(self, mean: jax.Array, chol: BlockCholesky, time_first: bool = False):
+        # stored as ``loc``: numpyro's Distribution.mean is a read-only property
+        self.loc, self.chol, self.time_first = mean, chol, time_first
+        shape = (mean.shape[1], mean.shape[0], mean.shape[2]) if time_first else mean.shape
+        super().__init__(batch_shape=(), event_shape=shape)
+
+    @property
+    def mean(self) -> jax.Array:
+        """The mean path in the value layout ([B, T, D], or [T, B, D] with ``time_first``)."""
+        return jnp.swapaxes(self.loc, 0, 1) if self.time_first else self.loc
+
+    def sample(self, key, sample_shape=()):
+        """Draws ``[*sample_shape, *event_shape]`` (every sequence's whole path), by block-tridiagonal
+        back-substitution (:func:`batch_sample`)."""
+        n = int(jnp.prod(jnp.array(sample_shape))) if sample_shape else 1
+        draws = batch_sample(key, self.chol, self.loc, n)  # [B, n, T, D]
+        draws = jnp.moveaxis(draws, 1, 0)
+        if self.time_first:
+            draws = jnp.swapaxes(draws, 1, 2)
+        return draws.reshape(*sample_shape, *self.event_shape)
+
+    def log_prob(self, value):
+        """log N(value | mean, J^-1) summed over the batch: one event, so a scalar per sample."""
+        v = jnp.swapaxes(value, -3, -2) if self.time_first else value
+        resid = v - self.loc
+        # ||L^T (x - m)||^2 block by block: L_t^T r_t + L_{t+1,t}^T r_{t+1}
+        lt_r = jnp.einsum("...btji,...btj->...bti", self.chol.diag, resid)
+        lt_r = lt_r.at[..., :-1, :].add(jnp.einsum("...btji,...btj->...bti", self.chol.lower, resid[..., 1:, :]))
+        logdet = jax.vmap(block_logdet)(self.chol)
+        n = self.loc.size
+        return -0.5 * jnp.sum(lt_r**2, axis=(-3, -2, -1)) + 0.5 * jnp.sum(logdet) - 0.5 * n * LOG_2PI

@@ -17,11 +17,11 @@ import numpyro
 import numpyro.distributions as dist
 
 from navsds.inference.hmm import FactoredTransitions, expected_potential, forward_backward
-from navsds.inference.kmeans import kmeans
+from navsds.inference.laplace_em_start import emission_belief, segmentation, start_params
 from navsds.inference.laplace_step import laplace_step
 from navsds.inference.lds import BlockCholesky, GaussianChain, batch_sample
 from navsds.models.slds import SLDS, check_inputs, check_sequences
-from navsds.models.slds_params import SLDSParams, spd_inverse
+from navsds.models.slds_params import SLDSParams
 from navsds.numerics import flat_random
 from navsds.numerics.constants import LOG_2PI
 
@@ -251,23 +251,6 @@ class SLDSGuide:
         state = jax.lax.fori_loop(jnp.where(first, 0, arhmm_iters), arhmm_iters + 1, iteration, state)
         return state, -self.elbo(state, obs, mask, inputs)
 
-    def _emission_belief(
-        self, params: SLDSParams, x0: jax.Array, valid: jax.Array
-    ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array, BlockCholesky]:
-        """(mean, cov, cross, logdet, chol) of a proper Gaussian q(x) centred on the initial states
-        ``x0`` [B, T, D]: independent steps with the emissions' precision C^T S^-1 C (ghost N(0, I)
-        at padded steps). The first sweep's Laplace step replaces it; it keeps an initial state a
-        belief whose ELBO is a finite bound."""
-        d = x0.shape[-1]
-        prec = params.C.T @ (params.C / params.obs_var[:, None])
-        w = valid[..., None, None]
-        eye = jnp.eye(d, dtype=x0.dtype)
-        chol_diag = jnp.where(w, jnp.linalg.cholesky(prec), eye)
-        cov = jnp.where(w, spd_inverse(prec), eye)
-        cross = jnp.zeros((*x0.shape[:2], d, d), x0.dtype)[:, 1:]
-        logdet = jnp.sum(valid, axis=1) * jnp.linalg.slogdet(prec)[1]
-        return x0, cov, cross, logdet, BlockCholesky(chol_diag, cross)
-
     def init_from_params(
         self,
         rng_key: jax.Array,
@@ -297,7 +280,7 @@ class SLDSGuide:
         )
         if self.model.observed_state:
             return state
-        mean, cov, cross, logdet, chol = self._emission_belief(params, x0, valid)
+        mean, cov, cross, logdet, chol = emission_belief(params, x0, valid)
         return state._replace(x_mean=mean, x_cov=cov, x_cross=cross, x_logdet=logdet, x_chol=chol)
 
     @property
@@ -400,7 +383,7 @@ class SLDSGuide:
             state = self._arhmm_noise(state, valid)
         if m.observed_state:
             return state
-        mean, cov, cross, logdet, chol = self._emission_belief(state.params, state.x_mean, valid)
+        mean, cov, cross, logdet, chol = emission_belief(state.params, state.x_mean, valid)
         return state._replace(x_mean=mean, x_cov=cov, x_cross=cross, x_logdet=logdet, x_chol=chol)
 
     def _pca_start(
@@ -436,31 +419,9 @@ class SLDSGuide:
         ARHMM iteration is then the hard segmentation's M-step. ``emissions`` (C, d, noise variances)
         and the sweeps' key ``key_sweeps`` are already the state's: the ARHMM reads neither."""
         k, d = self.model.num_states, self.model.latent_dim
-        w = valid.astype(x0.dtype)
-        vel = jnp.concatenate([jnp.zeros_like(x0[:, :1]), x0[:, 1:] - x0[:, :-1]], axis=1)
-        feats = jnp.concatenate([x0, vel], axis=-1).reshape(-1, 2 * d)
-        fmask = valid.reshape(-1)
-        scale = jnp.sqrt(jnp.sum(fmask[:, None] * feats**2, 0) / jnp.sum(fmask)) + 1e-12
-        _, labels = kmeans(key_km, feats / scale, k, fmask, self.init_kmeans_iters)
-        marg = jax.nn.one_hot(labels.reshape(valid.shape), k, dtype=x0.dtype) * w[..., None]
-        pair = marg[:, :-1, :, None] * marg[:, 1:, None, :]
+        marg, pair = segmentation(key_km, x0, valid, k, self.init_kmeans_iters)
         b_, t_ = valid.shape
-        C, dd, obs_var = emissions
-        p0 = SLDSParams(
-            log_init=jnp.full(k, -jnp.log(k)),
-            trans_logits=jnp.zeros((k, k)),
-            R=jnp.zeros((k, d)),
-            r=jnp.zeros(k),
-            init_mean=jnp.zeros((k, d)),
-            init_cov=jnp.broadcast_to(jnp.eye(d), (k, d, d)),
-            A=jnp.broadcast_to(jnp.eye(d), (k, d, d)),
-            b=jnp.zeros((k, d)),
-            Q=jnp.broadcast_to(jnp.eye(d), (k, d, d)),
-            C=C,
-            d=dd,
-            obs_var=obs_var,
-            W=jnp.zeros((k, self.model.transitions.input_dim)) if self.model.transitions.input_dim else None,
-        )
+        p0 = start_params(k, d, self.model.transitions.input_dim, emissions)
         # The ARHMM's EM steps are the sweep's own q(z) and parameter steps (:meth:`_em_iteration`) at a
         # q(x) that is a point mass on the PCA states, in the sweep's shapes; the zero covariances are
         # hidden from XLA's constant folding, so that the kernels are the sweep's.

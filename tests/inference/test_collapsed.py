@@ -13,9 +13,10 @@ from numpyro.infer.util import log_density
 from scipy.stats import multivariate_normal
 
 from navsds.inference.cavi import CAVI
-from navsds.inference.collapsed import CollapsedSLDS, chain_guide, fit_collapsed_svi
-from navsds.inference.guides.slds import SLDSGuide
-from navsds.models.slds import SLDS, Transitions
+from navsds.inference.collapsed import CollapsedSLDS, MarginalARHMM, chain_guide, fit_collapsed_svi
+from navsds.inference.guides.laplace_em import SLDSGuide
+from navsds.models.slds import SLDS
+from navsds.models.slds_transitions import RecurrentTransitions, StationaryTransitions
 
 
 def _prior_params(model, seed):
@@ -46,7 +47,7 @@ def _brute_force_log_joint(p, x, y, u=None):
 
 @pytest.mark.parametrize("num_inputs", [0, 1])
 def test_the_collapsed_log_joint_is_the_slds_with_z_enumerated(num_inputs):
-    model = SLDS(2, 2, 3, transitions=Transitions("recurrent", logit_scale=1.0, weight_scale=1.0, input_dim=num_inputs))
+    model = SLDS(2, 2, 3, transitions=RecurrentTransitions(logit_scale=1.0, weight_scale=1.0, input_dim=num_inputs))
     collapsed = CollapsedSLDS(model)
     p = jax.tree_util.tree_map(np.asarray, _prior_params(model, 0))
     rng = np.random.default_rng(0)
@@ -107,7 +108,7 @@ def test_at_the_same_q_x_the_collapsed_elbo_bounds_the_laplace_em_one_and_equals
     Stationary transitions keep the Laplace-EM ELBO exact (no Monte Carlo normaliser)."""
     y = _rotating_data(0)
     mask = jnp.asarray(np.arange(30)[None, :] < np.array([30] * 8 + [22] * 4)[:, None])
-    model = SLDS(num_states, 2, 3, transitions=Transitions("stationary"))
+    model = SLDS(num_states, 2, 3, transitions=StationaryTransitions())
     fit = CAVI(model, SLDSGuide(model)).run(jax.random.PRNGKey(0), 8, y, mask, progress_bar=False)
     laplace_em = -float(fit.losses[-1])
     collapsed, spread = _collapsed_elbo(CollapsedSLDS(model), fit.state, y, mask)
@@ -124,7 +125,7 @@ def test_svi_with_the_chain_guide_fits_an_rslds_as_well_as_laplace_em():
     Laplace-EM sweeps from the same start (the two bound the same log p(y, θ); the collapsed family
     is the tighter, Laplace-EM's closed-form steps the faster: 20 sweeps against 3000 SVI steps)."""
     y = _rotating_data(1)
-    model = SLDS(2, 2, 3, transitions=Transitions("recurrent"))
+    model = SLDS(2, 2, 3, transitions=RecurrentTransitions())
     guide = SLDSGuide(model)
     start = jax.jit(guide.init)(jax.random.PRNGKey(0), y)
     laplace_em = CAVI(model, guide).run(jax.random.PRNGKey(0), 20, y, progress_bar=False, init_state=start)
@@ -135,3 +136,22 @@ def test_svi_with_the_chain_guide_fits_an_rslds_as_well_as_laplace_em():
     # measured: 0.405 over the first steps, 0.678 over the last 100; Laplace-EM 0.485 after one sweep, 0.673 after 20
     assert last > first + 0.2
     assert last > -float(laplace_em.losses[-1]) / steps - 0.02
+
+
+def test_the_marginal_arhmm_is_the_observed_state_slds_with_z_enumerated():
+    """MarginalARHMM (z summed out by the forward algorithm in one factor) scores the observed-state
+    SLDS's own log joint, which numpyro's funsor enumeration of the scanned model computes."""
+    from numpyro.contrib.funsor import config_enumerate, enum
+    from numpyro.contrib.funsor import log_density as enumerated_log_density
+
+    model = SLDS(2, 2, transitions=RecurrentTransitions(), emissions=None)
+    x = jnp.asarray(np.cumsum(np.random.default_rng(0).normal(size=(3, 6, 2)), axis=1))
+    params = _prior_params(model, 1)
+    sites = model.site_values(params)
+    marginal, _ = log_density(MarginalARHMM(model), (x,), {}, sites)
+    # funsor sums z out of the model at fixed parameters (their sites hidden: log p(x | θ))
+    fixed = handlers.block(handlers.substitute(model, data=sites), hide=list(sites))
+    enumerated, _ = enumerated_log_density(enum(config_enumerate(fixed), -2), (x,), {}, {})
+    np.testing.assert_allclose(marginal, enumerated + model.log_prior(params), rtol=1e-10)
+    with pytest.raises(ValueError, match="observed-state SLDS"):
+        MarginalARHMM(SLDS(2, 2))

@@ -16,11 +16,19 @@ from scipy.special import logsumexp
 from scipy.stats import multivariate_normal
 
 from navsds.inference.forecast import ContextPosterior, context_posterior, predict, sample_futures
-from navsds.inference.guides.slds import SLDSGuide
+from navsds.inference.guides.laplace_em import SLDSGuide
 from navsds.inference.lds import LinearGaussianChain, kalman_smoother
-from navsds.models.slds import SLDS, SLDSParams, Transitions
+from navsds.models.slds import SLDS
+from navsds.models.slds_params import SLDSParams
+from navsds.models.slds_transitions import RecurrentOnlyTransitions, RecurrentTransitions, StationaryTransitions
 
 N_SE = 4.0
+#: The transitions parts by the form of their logits (this file's definitions branch on it).
+PARTS = {
+    "stationary": StationaryTransitions,
+    "recurrent": RecurrentTransitions,
+    "recurrent_only": RecurrentOnlyTransitions,
+}
 
 
 def _spd(rng, d, scale):
@@ -128,7 +136,7 @@ def test_observed_state_posterior_is_exact(kind):
     rng = np.random.default_rng(1)
     k, d, c = 3, 2, 4
     p = observed_params(rng, k, d, kind)
-    guide = SLDSGuide(SLDS(k, d, emissions=None, transitions=Transitions(kind)))
+    guide = SLDSGuide(SLDS(k, d, emissions=None, transitions=PARTS[kind]()))
     x = rng.normal(size=(4, c, d))
     # agent 0 full, 1 trailing padding, 2 leading padding, 3 a single valid step (leading and trailing)
     mask = np.array([[1, 1, 1, 1], [1, 1, 1, 0], [0, 1, 1, 1], [0, 0, 1, 0]], bool)
@@ -157,7 +165,7 @@ def test_input_driven_posterior_is_exact_with_each_agents_inputs_shifted_with_it
     rng = np.random.default_rng(2)
     k, d, c = 3, 2, 4
     p = observed_params(rng, k, d, kind)._replace(W=2.0 * rng.normal(size=(k, 1)))
-    guide = SLDSGuide(SLDS(k, d, emissions=None, transitions=Transitions(kind, input_dim=1)))
+    guide = SLDSGuide(SLDS(k, d, emissions=None, transitions=PARTS[kind](input_dim=1)))
     x = rng.normal(size=(3, c, d))
     u = rng.choice([-1.5, 1.5], size=(3, c, 1))
     mask = np.array([[1, 1, 1, 1], [1, 1, 1, 0], [0, 1, 1, 1]], bool)
@@ -195,7 +203,7 @@ def test_input_driven_futures_switch_with_the_future_inputs_step_by_step():
         obs_var=jnp.ones(1),
         W=jnp.array([[5.0], [-5.0]]),
     )
-    guide = SLDSGuide(SLDS(k, 1, emissions=None, transitions=Transitions("recurrent", input_dim=1)))
+    guide = SLDSGuide(SLDS(k, 1, emissions=None, transitions=RecurrentTransitions(input_dim=1)))
     rng = np.random.default_rng(3)
     u = rng.choice([-2.0, 2.0], size=(3, c + h, 1))
     u[:, c:c + 2, 0] = [[2.0, -2.0], [-2.0, 2.0], [2.0, -2.0]]  # both signs early in every future
@@ -216,7 +224,7 @@ def test_input_driven_futures_switch_with_the_future_inputs_step_by_step():
     with pytest.raises(ValueError, match=wrong_window):
         predict(jax.random.PRNGKey(0), guide, p, context, h, mask=mask, inputs=jnp.asarray(u[:, :-1]))
     with pytest.raises(ValueError, match="inputs were given but the transitions take none"):
-        plain = SLDSGuide(SLDS(k, 1, emissions=None, transitions=Transitions("recurrent")))
+        plain = SLDSGuide(SLDS(k, 1, emissions=None, transitions=RecurrentTransitions()))
         predict(jax.random.PRNGKey(0), plain, p._replace(W=None), context, h, inputs=jnp.asarray(u))
 
 
@@ -224,7 +232,7 @@ def test_latent_posterior_padding_matches_unpadded():
     rng = np.random.default_rng(2)
     k, d, n = 2, 2, 3
     p = as_jax(make_params(rng, k, d, n, kind="stationary"))
-    guide = SLDSGuide(SLDS(k, d, n, transitions=Transitions("stationary")))
+    guide = SLDSGuide(SLDS(k, d, n, transitions=StationaryTransitions()))
     y = rng.normal(size=(3, 6, n))
     mask = np.ones((3, 6), bool)
     mask[1, 4:] = False  # trailing padding
@@ -241,7 +249,7 @@ def test_single_state_latent_is_the_kalman_filter_and_its_prediction():
     d, n, c, horizon, s = 2, 3, 6, 3, 40_000
     p = as_jax(make_params(rng, 1, d, n, kind="stationary"))
     # fixed_params=False: prediction must still run E-steps only (an M-step would move off the filter)
-    guide = SLDSGuide(SLDS(1, d, n, transitions=Transitions("stationary")))
+    guide = SLDSGuide(SLDS(1, d, n, transitions=StationaryTransitions()))
     y = rng.normal(size=(3, c, n))
     mask = np.ones((3, c), bool)
     mask[1, 4:] = False  # trailing padding: its futures start 2 steps after its last valid step
@@ -292,12 +300,12 @@ def test_one_step_predictive_matches_the_exact_mixture(case):
     if case == "observed_recurrent":
         kind, n = "recurrent", d
         p = observed_params(rng, k, d, kind)
-        model = SLDS(k, d, emissions=None, transitions=Transitions(kind))
+        model = SLDS(k, d, emissions=None, transitions=PARTS[kind]())
         x_cov = np.zeros((2, d, d))
     else:
         kind, n = "stationary", 3
         p = make_params(rng, k, d, n, kind=kind)
-        model = SLDS(k, d, n, transitions=Transitions(kind))
+        model = SLDS(k, d, n, transitions=PARTS[kind]())
         x_cov = np.stack([_spd(rng, d, 0.2) for _ in range(2)])
     z_probs = rng.dirichlet(np.ones(k), size=2)
     x_mean = rng.normal(size=(2, d))
@@ -326,7 +334,7 @@ def test_transition_kinds_what_the_next_state_depends_on():
 
     def run(kind, z_probs, x_mean, **replace):
         p = as_jax(observed_params(np.random.default_rng(8), k, d, kind)._replace(**replace))
-        model = SLDS(k, d, emissions=None, transitions=Transitions(kind))
+        model = SLDS(k, d, emissions=None, transitions=PARTS[kind]())
         return np.asarray(sample_futures(key, model, p, ContextPosterior(z_probs, x_mean, zero_cov), horizon, s))
 
     # recurrent_only: z_{C+1} depends on x_C alone, so z_C changes nothing, sample for sample
