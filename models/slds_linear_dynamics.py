@@ -207,7 +207,11 @@ class LinearGaussianDynamics(ABC):
             return -(expected_complete_log_lik(stats, init_mean, init_cov, A, b, Q) + log_prior) / total
 
         start = {n: t.inv(jnp.asarray(values[n])) for n, t in transforms.items()}
-        (init_mean, init_cov, A, b, Q), _ = at(minimize_lbfgs(loss, start, lbfgs_steps).params)
+        # a deep line search: a user's sites can be scaled very differently (a turn rate known to 0.01
+        # beside a noise scale known to 10 %), and the first, steepest-descent step of unit length
+        # then overshoots the sharp direction by orders of magnitude
+        fit = minimize_lbfgs(loss, start, lbfgs_steps, max_backtracks=30, shrink=0.5)
+        (init_mean, init_cov, A, b, Q), _ = at(fit.params)
         return params._replace(init_mean=init_mean, init_cov=init_cov, A=A, b=b, Q=Q)
 
     def _site_transforms(self, values: dict[str, jax.Array], num_states: int, latent_dim: int) -> dict:
