@@ -41,8 +41,12 @@ import numpy as np  # noqa: E402
 from scipy.optimize import linear_sum_assignment  # noqa: E402
 
 from navsds.inference.cavi import CAVI  # noqa: E402
-from navsds.inference.guides.slds import SLDSGuide  # noqa: E402
-from navsds.models.slds import SLDS, Transitions  # noqa: E402
+from navsds.inference.guides.laplace_em import SLDSGuide  # noqa: E402
+from navsds.models.slds import SLDS  # noqa: E402
+from navsds.models.slds_transitions import RecurrentOnlyTransitions, RecurrentTransitions  # noqa: E402
+
+#: The data files' ``transitions`` label -> the transitions part they were sampled from.
+TRANSITIONS = {"recurrent": RecurrentTransitions, "recurrent_only": RecurrentOnlyTransitions}
 
 # ssm reference figures from /work/shared/bench/README.md: (s per iteration, init s, fit s, ELBO/step, held-out/step)
 SSM = {
@@ -162,7 +166,7 @@ def main() -> None:
     y, y_test = jnp.asarray(data["y_train"], dtype), jnp.asarray(data["y_test"], dtype)
     b, t, n = y.shape
     k, d = data["As"].shape[0], data["As"].shape[1]
-    model = SLDS(k, d, n, transitions=Transitions(kind))
+    model = SLDS(k, d, n, transitions=TRANSITIONS[kind]())
     guide = SLDSGuide(
         model,
         num_samples=args.num_samples,

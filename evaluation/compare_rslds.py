@@ -1,66 +1,17 @@
 """The recurrent ARHMM in the inference comparison (issue 8): ``navsds compare --model rslds``.
 
-The model is the observed-state rSLDS (:class:`~navsds.models.slds.SLDS` with ``emissions=None``): the
-agent's kinematic state x_t (position and velocity, scaled) is the data, the intent z_t switches the
-affine dynamics and, with recurrent transitions, depends on z_{t-1} and x_{t-1}. Its parameters are
-the SLDS's own sample sites (``rslds/pi0``, ``rslds/R``, ``rslds/r``, ``rslds/log_P``,
-``rslds/dynamics/{init_precision, init_mean, precision, weights}``) with the SLDS's priors.
-
-z is summed out exactly by the forward algorithm
-(:func:`~navsds.inference.guides.slds.observed_log_likelihood`) inside the model,
-one factor log p(x | θ) (:class:`MarginalARHMM`): its log joint is the SLDS's log p(x, θ) with z
-enumerated — tested against numpyro's funsor enumeration of the SLDS itself. Why a factor rather
-than the enumerated SLDS with :func:`~navsds.evaluation.compare.collapsed_model`: the same number,
-but numpyro's ``TraceEnum_ELBO`` is wrong for enumerated sites inside ``scan`` (models/slds.py),
-and funsor's enumeration of the scanned chain cost 16 s of compilation for the value and 26 s for
-its gradient (40 sequences, K = 3, on 2 busy CPU cores), per algorithm; the forward algorithm
-compiles in a fraction of that and runs as fast (~1 ms per gradient). With no discrete site left,
-every algorithm of the runner scores the same log joint: SVI's ``Trace_ELBO``, NUTS's potential,
-MAP-EM's -log p(x, θ̂).
-
-Algorithms (:data:`ALGORITHMS`):
-
-- ``map_em``: :class:`~navsds.inference.guides.slds.SLDSGuide` on the observed state, which is
-  exact EM (q(z) by forward-backward; closed-form MAP M-steps of the initial state and dynamics,
-  L-BFGS on the recurrence weights), i.e. MAP-EM. There is no ``cavi`` row: SLDSGuide keeps point
-  parameters (Laplace-EM), it has no variational Bayes over θ.
-- ``svi_delta`` (MAP), ``svi_normal``, ``svi_lowrank``: numpyro autoguides over the continuous
-  parameter sites (z already summed out), ``Trace_ELBO``.
-- ``nuts``: NUTS over the same sites, when the model's size (valid steps x K x (D^2 + K), the terms
-  of one log-density evaluation) is under the runner's ``nuts_max_size``.
-
-Every fit starts from the same kind of point: SLDSGuide's initialisation (k-means segmentation of
-(x_t, x_t - x_{t-1}), then the hard-segmentation M-step; no EM sweeps), for MAP-EM its own start,
-for SVI and NUTS :attr:`~navsds.evaluation.compare.ModelSpec.init_values` (with pi0, and P for
-stationary transitions, at their Dirichlet posterior mean rather than the mode, which is 0 for a
-state no sequence starts in: a point of zero density in numpyro's unconstrained space).
-
-Scores specific to this model: the pointwise log-likelihood is per sequence, log p(x_b | θ) by the
-forward algorithm (nats per sequence; ``heldout_ll`` is the mean over held-out sequences of the
-posterior predictive log density). The task metric ``ade`` (metres): for each held-out sequence,
-the first ``context`` steps condition the model (exact forward filter for q(z_{C-1})), then futures
-are sampled from the model (:func:`~navsds.models.slds.sample_step`) over the rest of the
-sequence, pooled over the posterior draws (at least ``forecast_samples`` futures in all, one or
-more per draw); the ADE is the Euclidean distance between the pooled predictive's median path (per
-step and coordinate) and the true positions, in metres (the state's first two dimensions times
-``state_scale``), averaged over each sequence's valid future steps, then over sequences. The
-median, not the mean: a broad posterior (NUTS or AutoNormal on a few sequences) holds some
-explosive draws (A_k with a spectral radius above 1), whose futures grow geometrically and move a
-mean by metres — measured on 8 training pedestrians, the ADE of the NUTS mean path was 9.4 m with
-one set of forecast keys and 0.77 m with another.
-
-:func:`comparison_data` turns scenes into the CLI's data: the fully valid tracks of one agent type
-(Table 1's seeded 0.7 / 0.3 split; at most 16 / 8 of them), their kinematic state every 10th step
-(1 s: 10 steps of 9.1 s tracks), divided by the training RMS of positions and of velocities.
+The observed-state rSLDS with z summed out by the forward algorithm
+(:class:`~navsds.inference.collapsed.MarginalARHMM`), so that every algorithm scores one log joint:
+MAP-EM (the Laplace-EM guide, exact EM on the observed state), numpyro autoguides and NUTS, all
+started from the guide's initialisation. The task metric is the ADE (metres) of the pooled posterior
+predictive median path. The protocol and its reasons are in :doc:`/models/slds`.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
 from functools import partial
 from typing import Any
 
@@ -70,21 +21,15 @@ import numpy as np
 
 from navsds.evaluation.compare import ModelSpec, register_model
 from navsds.evaluation.experiments.table1 import Table1Config, split_agents
-from navsds.evaluation.predictors import TrajectorySet, kinematic_state
-from navsds.inference.collapsed import CollapsedSLDS
-from navsds.inference.guides.slds import SLDSGuide
+from navsds.evaluation.predictors import TrajectorySet
+from navsds.inference.collapsed import MarginalARHMM
+from navsds.inference.guides.laplace_em import SLDSGuide
 from navsds.inference.hmm import forward_filter
-from navsds.models.slds import (
-    SLDS,
-    AffineGaussianDynamics,
-    SLDSParams,
-    TransitionKind,
-    Transitions,
-    check_sequences,
-    dynamics_log_lik,
-    sample_step,
-    transition_log_probs,
-)
+from navsds.inference.slds_fit import kinematic_scale, kinematic_state
+from navsds.models.slds import SLDS, check_sequences, sample_step
+from navsds.models.slds_linear_dynamics import AffineGaussianDynamics, LinearGaussianDynamics
+from navsds.models.slds_params import SLDSParams
+from navsds.models.slds_transitions import RecurrentTransitions, SLDSTransitions, Transitions
 from navsds.numerics import flat_random
 
 log = logging.getLogger(__name__)
@@ -94,21 +39,6 @@ ALGORITHMS = ("map_em", "svi_delta", "svi_normal", "svi_lowrank", "nuts")
 
 #: The scope prefix of the model's sites.
 NAME = "rslds"
-
-
-@dataclass(frozen=True)
-class MarginalARHMM(CollapsedSLDS):
-    """The observed-state SLDS ``slds`` with z summed out (:class:`~navsds.inference.collapsed.CollapsedSLDS`
-    of an ARHMM): its parameter sites (the SLDS's own names and priors), then one factor
-    ``<name>/log_lik`` = Σ_b log p(x_b | θ) by the forward algorithm.
-
-    Called as ``model(obs, mask)``: ``obs`` [B, T, D] the states, ``mask`` [B, T] bool (True = valid;
-    trailing padding only) or None. Its log joint equals the SLDS's log p(x, θ) with z enumerated.
-    """
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.slds, SLDS) or not self.slds.observed_state:
-            raise ValueError("slds must be an observed-state SLDS (emissions=None): the ARHMM over the measured state")
 
 
 def _sequences(data: Any, what: str, dim: int | None) -> tuple[jax.Array, jax.Array]:
@@ -152,7 +82,7 @@ def _predictive_median(
     ``context..T-1``) per posterior draw (site -> [S, ...]), pooled over the draws: the median path
     of the posterior predictive, each sequence conditioned on its first ``context`` steps of ``obs``
     [A, T, D]."""
-    kind = model.slds.transitions.kind
+    transitions = model.slds.transitions
     params = jax.vmap(model.params)(draws)  # leading axis S
     ctx = obs[:, :context]
     num_draws, num_agents = params.log_init.shape[0], ctx.shape[0]
@@ -161,7 +91,8 @@ def _predictive_median(
     def filtered(p: SLDSParams) -> jax.Array:
         # [A, K] log p(z_{C-1} | x_{0..C-1}), the exact forward filter on the context
         last = lambda lik, trans: forward_filter(p.log_init, trans, lik)[1][-1]  # noqa: E731
-        return jax.vmap(last)(jax.vmap(lambda c: dynamics_log_lik(p, c))(ctx), transition_log_probs(p, kind, ctx))
+        dyn = jax.vmap(lambda c: model.slds.dynamics.log_lik(p, c))(ctx)
+        return jax.vmap(last)(dyn, transitions.log_probs(p, ctx))
 
     log_z = jax.vmap(filtered)(params)  # [S, A, K]
     z = flat_random.categorical(k_z, log_z[:, None], axis=-1, shape=(num_draws, num_samples, num_agents))
@@ -171,7 +102,7 @@ def _predictive_median(
         # the model's own step for every draw and sample; only the median over them is kept, so
         # memory is one step of S x n x A states, whatever the horizon
         keys = jax.random.split(key, num_draws)
-        carry = jax.vmap(lambda k, p, zz, xx: sample_step(k, p, kind, zz, xx))(keys, params, *carry)
+        carry = jax.vmap(lambda k, p, zz, xx: sample_step(k, p, transitions, zz, xx))(keys, params, *carry)
         return carry, jnp.median(carry[1].reshape(-1, *carry[1].shape[2:]), axis=0)
 
     _, means = jax.lax.scan(step, (z, x), jax.random.split(k_steps, obs.shape[1] - context))  # [H, A, D]
@@ -227,8 +158,8 @@ def rslds_spec(
     test: Any = None,
     *,
     num_states: int = 3,
-    transitions: TransitionKind | Transitions = "recurrent",
-    dynamics: AffineGaussianDynamics | None = None,
+    transitions: SLDSTransitions | str | None = None,
+    dynamics: LinearGaussianDynamics | None = None,
     recurrence_scale: float | None = None,
     state_scale: Sequence[float] | None = None,
     context: int | None = None,
@@ -243,12 +174,14 @@ def rslds_spec(
         train, test: obs [B, T, D] (the state per step, e.g. scaled (x, y, vx, vy)) or (obs, mask
             [B, T] bool, valid steps first); ``test`` held out, or None.
         num_states: K >= 1 intents.
-        transitions: "stationary", "recurrent" (default) or "recurrent_only", or a
-            :class:`~navsds.models.slds.Transitions` (with its prior).
-        dynamics: the dynamics' prior (default :class:`~navsds.models.slds.AffineGaussianDynamics`,
-            noise variance 0.01 per step: meant for a state scaled to unit RMS).
+        transitions: the transitions part (default
+            :class:`~navsds.models.slds_transitions.RecurrentTransitions`; a kind string is the
+            deprecated spelling of :func:`~navsds.models.slds_transitions.Transitions`).
+        dynamics: the dynamics part (default
+            :class:`~navsds.models.slds_linear_dynamics.AffineGaussianDynamics`, noise variance 0.01
+            per step: meant for a state scaled to unit RMS).
         recurrence_scale: prior standard deviation of the recurrence weights R (logits per unit of
-            the state) and of the logits log_P and r, in place of the Transitions' own (10).
+            the state) and of the logits log_P and r, in place of the transitions part's own (10).
         state_scale: [D] units per model unit (metres, metres per second) for the ADE; default ones.
         context: conditioning steps of the ADE (default a quarter of the test length, at least 1).
         forecast_samples: sampled futures of the ADE, split over the posterior draws.
@@ -261,16 +194,17 @@ def rslds_spec(
     """
     if isinstance(num_states, bool) or not isinstance(num_states, int | np.integer) or num_states < 1:
         raise ValueError(f"rslds: num_states must be a positive integer, got {num_states!r}")
-    if isinstance(transitions, str):
+    if transitions is None:
+        transitions = RecurrentTransitions()
+    elif isinstance(transitions, str):
         transitions = Transitions(transitions)
-    if not isinstance(transitions, Transitions):
-        raise ValueError(f"rslds: transitions must be a kind or a Transitions, got {transitions!r}")
+    if not isinstance(transitions, SLDSTransitions):
+        raise ValueError(f"rslds: transitions must be a transitions part, got {transitions!r}")
     if recurrence_scale is not None:
         number = isinstance(recurrence_scale, int | float | np.number) and not isinstance(recurrence_scale, bool)
         if not (number and math.isfinite(recurrence_scale) and recurrence_scale > 0):
             raise ValueError(f"rslds: recurrence_scale must be a positive number, got {recurrence_scale!r}")
-        scale_ = float(recurrence_scale)
-        transitions = dataclasses.replace(transitions, logit_scale=scale_, weight_scale=scale_)
+        transitions = transitions.with_recurrence_prior(float(recurrence_scale))
     dynamics = AffineGaussianDynamics() if dynamics is None else dynamics
     for name, value in (("forecast_samples", forecast_samples), ("init_restarts", init_restarts)):
         if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
@@ -300,12 +234,10 @@ def rslds_spec(
         # mode of a state no sequence starts in is pi0_k = 0 (1e-300), -690 in numpyro's unconstrained
         # space, where NUTS and AutoNormal start at a point of zero density and Adam takes thousands of
         # steps to leave
-        tr = slds.transitions
-        n0 = jnp.sum(state.marginals[:, 0], 0) + tr.concentration
-        sites[f"{NAME}/pi0"] = n0 / jnp.sum(n0)
-        if tr.kind == "stationary":
-            counts = jnp.sum(state.pairwise, (0, 1)) + tr.concentration + tr.stickiness * jnp.eye(k)
-            sites[f"{NAME}/P"] = counts / jnp.sum(counts, -1, keepdims=True)
+        simplex = slds.transitions.posterior_mean_sites(
+            jnp.sum(state.marginals[:, 0], 0), jnp.sum(state.pairwise, (0, 1))
+        )
+        sites.update({f"{NAME}/{name}": value for name, value in simplex.items()})
         return sites
 
     def cavi_guide(point_estimate: bool) -> SLDSGuide:
@@ -368,20 +300,17 @@ def comparison_data(
     at most ``max_train`` / ``max_test`` of them (a subset seeded by ``seed``; None keeps all, the
     counts are logged); the kinematic state (x, y, vx, vy) every ``stride``-th step (10: 1 s at
     10 Hz, 10 steps of a 9.1 s track), divided by the training RMS of positions and of velocities
-    (as :class:`~navsds.evaluation.predictors.SLDSPredictor`): the dynamics prior's noise variance
+    (:func:`~navsds.inference.slds_fit.kinematic_scale`): the dynamics prior's noise variance
     0.01 then means about 10 % of the state's spread.
 
-    Why the default sizes: NUTS. One leapfrog step costs ~1 ms on a CPU whatever the data (the
-    prior's Wishart and matrix-normal densities and their inverses dominate, not the forward
-    algorithm) and ~2.5 ms for 42 sequences of 10 steps; with 63 steps per iteration its 2 x 1000
-    iterations take minutes, so the data are kept to what a couple of minutes allow.
+    Why the default sizes: NUTS, whose cost per leapfrog step is dominated by the prior's densities
+    and inverses, not the data; the data are kept to what a couple of minutes of NUTS allow.
 
     The options: K = ``num_states``, recurrent transitions with recurrence priors of standard
     deviation 2 (logits per unit RMS of the state: still room for near-certain switches), the ADE's
     context a quarter of the steps. Why not the SLDS's default 10: the softmax is unchanged by a
-    shift of each row of log_P (and of r), so those directions are known only through the prior;
-    10 wide, NUTS needed 255 leapfrog steps per iteration on the 12 default scenes' pedestrians, at
-    2 it needs 63 (measured, 500 warm-up steps), a quarter of the time.
+    shift of each row of log_P (and of r), so those directions are known only through the prior, and
+    a wide prior there makes NUTS take several times more leapfrog steps (bench/README.md).
 
     Returns:
         train (obs [B, T', 4], mask [B, T']), test the same, and the options of :func:`rslds_spec`
@@ -405,16 +334,14 @@ def comparison_data(
         return state[keep]
 
     train, test = subset(split.train, max_train, "train"), subset(split.test, max_test, "test")
-    pos_rms = float(np.sqrt(np.mean(train[..., :2] ** 2))) + 1e-6
-    vel_rms = float(np.sqrt(np.mean(train[..., 2:] ** 2))) + 1e-6
-    scale = np.array([pos_rms, pos_rms, vel_rms, vel_rms])
+    scale = kinematic_scale(train)
 
     def arrays(state: np.ndarray) -> tuple[jax.Array, jax.Array]:
         return jnp.asarray(state / scale), jnp.ones(state.shape[:2], bool)
 
     options = {
         "num_states": num_states,
-        "transitions": "recurrent",
+        "transitions": RecurrentTransitions(),
         "recurrence_scale": 2.0,
         "state_scale": tuple(scale.tolist()),
         "context": max(1, train.shape[1] // 4),
@@ -424,7 +351,6 @@ def comparison_data(
 
 __all__ = [
     "ALGORITHMS",
-    "MarginalARHMM",
     "comparison_data",
     "forecast_ade",
     "rslds_spec",

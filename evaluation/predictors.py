@@ -7,8 +7,9 @@ mixture (:class:`~navsds.models.predictive.TrajectoryMixture`) over the rest of 
 - :class:`ConditionalGMMPredictor` — the paper's cGMM: a diagonal base GMM whose weights, means and
   log standard deviations shift linearly with the agent's initial pose in the ego's frame.
 - :class:`SLDSPredictor` — an (r)SLDS over the kinematic state (position and velocity per step),
-  fitted by Laplace-EM; prediction is the posterior over (z_C, x_C) after ``context`` steps, then
-  ``num_samples`` sampled futures, summarised per step by a fitted mixture (the paper's protocol).
+  fitted by :func:`~navsds.inference.slds_fit.fit_kinematic_slds`; prediction is the posterior over
+  (z_C, x_C) after ``context`` steps, then ``num_samples`` sampled futures, summarised per step by a
+  fitted mixture (the paper's protocol).
 
 Predictors are frozen dataclasses of hyperparameters; ``fit`` returns the fitted state (no hidden
 mutable state), ``predict`` takes it. Data travel as a :class:`TrajectorySet`.
@@ -25,14 +26,14 @@ import numpy as np
 
 from navsds.evaluation.predictive import summarise_samples
 from navsds.inference.cavi import CAVI
-from navsds.inference.forecast import predict as slds_predict
 from navsds.inference.guides.conditional_gmm import fit_svi
 from navsds.inference.guides.gmm import GMMGuide
-from navsds.inference.guides.slds import SLDSGuide
+from navsds.inference.slds_fit import SLDSFitted, fit_kinematic_slds, kinematic_state
 from navsds.models.conditional import ConditionalGMM, FeatureScaling, standardise
 from navsds.models.mixtures import GMM, MixtureParams, empirical_prior, flatten_future, step_mixture
 from navsds.models.predictive import TrajectoryMixture, mixture_mode
-from navsds.models.slds import SLDS, GaussianEmissions, Transitions
+from navsds.models.slds_emissions import IdentityEmissions
+from navsds.models.slds_transitions import RecurrentTransitions, SLDSTransitions, Transitions
 from navsds.numerics import flat_random
 
 
@@ -221,31 +222,22 @@ class ConditionalGMMPredictor:
         )
 
 
-class SLDSFitted(NamedTuple):
-    guide: SLDSGuide
-    params: Any
-    scale: np.ndarray  # [4] the per-dimension scale the state was divided by
-
-
-def kinematic_state(tracks: TrajectorySet) -> np.ndarray:
-    """[A, T, 4] (x, y, vx, vy) per step: the rSLDS's continuous state."""
-    return np.concatenate([tracks.positions, tracks.velocities], axis=-1)
-
-
 @dataclass(frozen=True)
 class SLDSPredictor:
-    """An rSLDS over the kinematic state (x, y, vx, vy).
+    """An rSLDS over the kinematic state (x, y, vx, vy) (:func:`~navsds.inference.slds_fit.kinematic_state`).
 
     ``emissions="observed"`` (default) is the observed-state variant — the state is the measured
     position and velocity, so the model is a recurrent autoregressive HMM, fitted by exact EM and
     conditioned exactly on the context by the forward filter; ``"latent"`` adds identity emissions
-    with noise and fits by Laplace-EM (far slower). The state is divided by a per-dimension scale
-    (the training RMS of positions and of velocities) so the recurrence weights' prior means the same
-    for metres and metres per second; predictions are mapped back to metres.
+    with noise and fits by Laplace-EM (far slower). The state is divided by the training RMS of
+    positions and of velocities (:func:`~navsds.inference.slds_fit.kinematic_scale`) so the
+    recurrence weights' prior means the same for metres and metres per second; predictions are mapped
+    back to metres. ``transitions`` is the transitions part (a kind string is the deprecated
+    spelling of :func:`~navsds.models.slds_transitions.Transitions`).
     """
 
     num_states: int = 10
-    transitions: Literal["stationary", "recurrent", "recurrent_only"] = "recurrent"
+    transitions: SLDSTransitions | str = RecurrentTransitions()  # noqa: RUF009  (frozen: shared safely)
     emissions: Literal["observed", "latent"] = "observed"
     iters: int = 25
     init_restarts: int = 2
@@ -254,41 +246,34 @@ class SLDSPredictor:
     #: EM sweeps of each per-step summary (from its k-means start)
     summary_iters: int = 20
     #: L-BFGS steps on the recurrence weights per sweep; warm-started across sweeps, so a few
-    #: suffice (measured on synthetic vehicles, K = 10: ELBO per step 16.4012 at 3 against 16.4026 at
-    #: 10 after 5 sweeps, at a third of the cost per sweep)
+    #: suffice (bench/README.md: the ELBO at 3 and at 10 steps)
     lbfgs_steps: int = 3
     #: ARHMM EM sweeps of the initialisation (for the observed state these are the same sweeps as the fit)
     init_arhmm_iters: int = 10
 
-    def _model(self) -> SLDS:
-        # scaled state: noise_var 1e-2 is ~10 % of the state's RMS, a measurement-noise scale
-        emissions = None if self.emissions == "observed" else GaussianEmissions(kind="identity", noise_var=1e-2)
-        return SLDS(self.num_states, 4, 4, transitions=Transitions(self.transitions), emissions=emissions)
-
     def fit(self, train: TrajectorySet, rng_key: jax.Array) -> SLDSFitted:
-        state = kinematic_state(train)
-        pos_rms = np.sqrt(np.mean(state[..., :2] ** 2)) + 1e-6
-        vel_rms = np.sqrt(np.mean(state[..., 2:] ** 2)) + 1e-6
-        scale = np.array([pos_rms, pos_rms, vel_rms, vel_rms])
-        obs = jnp.asarray(state / scale)
-        model = self._model()
-        guide = SLDSGuide(
-            model,
+        transitions = Transitions(self.transitions) if isinstance(self.transitions, str) else self.transitions
+        # scaled state: noise_var 1e-2 is ~10 % of the state's RMS, a measurement-noise scale
+        emissions = None if self.emissions == "observed" else IdentityEmissions(noise_var=1e-2)
+        return fit_kinematic_slds(
+            rng_key,
+            train,
+            num_states=self.num_states,
+            transitions=transitions,
+            emissions=emissions,
+            num_sweeps=self.iters,
             lbfgs_steps=self.lbfgs_steps,
             init_arhmm_iters=self.init_arhmm_iters,
             init_restarts=self.init_restarts,
+            progress_bar=False,
         )
-        fit = CAVI(model, guide).run(rng_key, self.iters, obs, progress_bar=False)
-        return SLDSFitted(guide, fit.state.params, scale)
 
     def predict(self, fitted: SLDSFitted, test: TrajectorySet, context: int, rng_key: jax.Array) -> Prediction:
         _check_context(context, test.num_steps)
         k_pred, k_sum = jax.random.split(rng_key)
-        obs = jnp.asarray(kinematic_state(test)[:, :context] / fitted.scale)
-        futures = slds_predict(
-            k_pred, fitted.guide, fitted.params, obs, test.num_steps - context, num_samples=self.num_samples
-        )
-        positions = futures[..., :2] * jnp.asarray(fitted.scale[:2])
+        context_state = kinematic_state(test)[:, :context]
+        futures = fitted.forecast(k_pred, context_state, test.num_steps - context, num_samples=self.num_samples)
+        positions = futures[..., :2]
         # summarised on the full horizon (the first predicted step repeated in front), so every
         # context shares one compiled summary; the repeated steps are cut off again
         lead = context - 1

@@ -20,9 +20,12 @@ from numpyro.infer.util import log_density
 from navsds.cli import main
 from navsds.evaluation import compare
 from navsds.evaluation.compare import AlgorithmSpec, enumerated_log_joint, run_comparison
-from navsds.evaluation.compare_rslds import MarginalARHMM, comparison_data, forecast_ade, rslds_spec
-from navsds.inference.guides.slds import SLDSGuide, observed_log_likelihood
-from navsds.models.slds import SLDS, SLDSParams, Transitions
+from navsds.evaluation.compare_rslds import comparison_data, forecast_ade, rslds_spec
+from navsds.inference.collapsed import MarginalARHMM, observed_log_likelihood
+from navsds.inference.guides.laplace_em import SLDSGuide
+from navsds.models.slds import SLDS
+from navsds.models.slds_params import SLDSParams
+from navsds.models.slds_transitions import RecurrentTransitions, StationaryTransitions
 
 pytestmark = pytest.mark.slow
 
@@ -52,7 +55,7 @@ TRUE = SLDSParams(
 
 
 def slds():
-    return SLDS(K, D, transitions=Transitions("recurrent"), emissions=None, name="rslds")
+    return SLDS(K, D, transitions=RecurrentTransitions(), emissions=None, name="rslds")
 
 
 def sample_sequences(seed, num_sequences, num_steps):
@@ -159,7 +162,7 @@ def test_the_table_has_a_finite_row_per_algorithm(map_fits):
 def test_forecast_ade_is_the_displacement_of_the_median_path_in_metres():
     # one state, x_t = x_{t-1} + b with (almost) no noise: a constant velocity; the predicted path
     # from a context is then exact, and a wrong drift b' errs by h |b' - b| at future step h
-    model = MarginalARHMM(SLDS(1, 2, transitions=Transitions("stationary"), emissions=None, name="rslds"))
+    model = MarginalARHMM(SLDS(1, 2, transitions=StationaryTransitions(), emissions=None, name="rslds"))
     steps, context = 8, 3
     drift = np.array([0.5, -0.2])
     start = np.array([[0.0, 0.0], [1.0, 2.0]])
