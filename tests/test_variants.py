@@ -1,6 +1,8 @@
 """Writing a new model variant, as a user does it: a sub-model defined in this file alone — no library
 edit — plugs into the trajectory model (as the rSLDS's dynamics) and into the scene model (as the
-hidden pedestrians' dynamics), and is fitted with SVI and with the comparison runner.
+hidden pedestrians' dynamics), and is fitted by the library's own Laplace-EM guide (exact EM on the
+observed state, Laplace-EM on a latent one), by SVI and by the comparison runner; and a swap of the
+rSLDS's transitions for input-driven ones.
 
 The sub-model is a constant-turn-rate dynamics: state ``[x, y, vx, vy]`` (metres, m/s); per step the
 velocity turns by ``omega dt`` and the position moves along it, plus white-noise acceleration. In the
@@ -9,7 +11,6 @@ acceleration noise; in the scene the slots turn at one fixed rate.
 """
 
 from dataclasses import dataclass, field
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -25,26 +26,31 @@ from numpyro.infer.initialization import init_to_value
 from numpyro.infer.util import log_density
 
 from navsds.datasets.synthetic import generate_scene
-from navsds.evaluation.compare import ModelSpec, enumerated_log_joint, register_model, run_comparison
-from navsds.evaluation.compare_rslds import MarginalARHMM
+from navsds.evaluation.compare import ModelSpec, register_model, run_comparison
 from navsds.inference.cavi import CAVI
-from navsds.inference.guides.slds import observed_log_likelihood
-from navsds.inference.hmm import forward_backward
+from navsds.inference.collapsed import MarginalARHMM, observed_log_likelihood
+from navsds.inference.forecast import predict
+from navsds.inference.guides.laplace_em import SLDSGuide
 from navsds.inference.slot_filter import SlotFilter
 from navsds.models.association import PedestrianSlots
 from navsds.models.scene import SceneModel, scene_inputs
-from navsds.models.slds import SLDS, SLDSParams, Transitions, dynamics_log_lik
+from navsds.models.slds import SLDS
+from navsds.models.slds_emissions import IdentityEmissions
+from navsds.models.slds_linear_dynamics import LinearGaussianDynamics
+from navsds.models.slds_params import SLDSParams
+from navsds.models.slds_transitions import RecurrentTransitions, StationaryTransitions
 
 
 @dataclass(frozen=True)
-class ConstantTurnRate:
+class ConstantTurnRate(LinearGaussianDynamics):
     """``v_t = Rot(omega dt) v_{t-1}``, ``p_t = p_{t-1} + dt v_t``, plus white-noise acceleration.
 
-    As rSLDS dynamics (``sample`` / ``site_values``, the protocol of
-    :class:`~navsds.models.slds.AffineGaussianDynamics`): per state a turn rate ``turn_rate`` ~
-    N(0, turn_scale^2) rad/s and an acceleration noise ``accel_std`` ~ LogNormal(log accel_std, 0.5)
-    m/s^2; the initial state ~ N(0, diag(init_var)). As slot dynamics (``initial`` / ``predict`` /
-    ``transition``, the :class:`~navsds.models.association.Dynamics` protocol): the fixed ``turn_rate``.
+    As rSLDS dynamics (``sample`` / ``site_values``, all that
+    :class:`~navsds.models.slds_linear_dynamics.LinearGaussianDynamics` asks: its generic M-step
+    fits the sites): per state a turn rate ``turn_rate`` ~ N(0, turn_scale^2) rad/s and an
+    acceleration noise ``accel_std`` ~ LogNormal(log accel_std, 0.5) m/s^2; the initial state ~
+    N(0, diag(init_var)). As slot dynamics (``initial`` / ``predict`` / ``transition``, the
+    :class:`~navsds.models.association.Dynamics` protocol): the fixed ``turn_rate``.
     """
 
     dt: float = 0.1
@@ -115,7 +121,7 @@ def turning_model() -> SLDS:
         num_states=2,
         latent_dim=4,
         emissions=None,
-        transitions=Transitions("stationary", stickiness=50.0),
+        transitions=StationaryTransitions(stickiness=50.0),
         dynamics=ConstantTurnRate(),
     )
 
@@ -179,168 +185,101 @@ def test_the_new_dynamics_drives_the_hidden_pedestrians_of_the_scene_model():
     assert err.max() < 0.1
 
 
-# --- a CAVI guide for the new sub-model ------------------------------------------------------------
-
-
-class TurningState(NamedTuple):
-    """Point parameters of the turning ARHMM: log pi0 [K], log P [K, K], turn rates [K] rad/s,
-    acceleration noise [K] m/s^2."""
-
-    log_init: jax.Array
-    log_trans: jax.Array
-    turn_rate: jax.Array
-    accel_std: jax.Array
-
-
-def _newton_step(objective, value: jax.Array) -> jax.Array:
-    """One damped Newton step up a scalar ``objective``: the full step or a half, quarter or eighth
-    of it, whichever is best — or ``value`` itself if none improves (so a sweep never goes down)."""
-    g, h = jax.grad(objective)(value), jax.hessian(objective)(value)
-    step = jnp.where(h < 0, -g / h, 0.0)
-    candidates = jnp.stack([value] + [value + step / 2**i for i in range(4)])
-    scores = jax.vmap(objective)(candidates)
-    return candidates[jnp.argmax(jnp.where(jnp.isfinite(scores), scores, -jnp.inf))]
-
-
-@dataclass(frozen=True)
-class TurningEMGuide:
-    """MAP-EM for the observed-state rSLDS with :class:`ConstantTurnRate` dynamics and stationary
-    transitions, as a CAVI guide of :class:`~navsds.evaluation.compare_rslds.MarginalARHMM`.
-
-    A sweep: q(z) exact by forward-backward; then each parameter block to its maximum of
-    E_q[log p(x, z | θ)] + log p(θ): pi0 and P closed form (Dirichlet MAP), each turn rate by a grid
-    over (-pi/dt, pi/dt) refined by Newton (kept only where it improves), each noise scale by Newton
-    in log sigma (the objective is concave there). Every block step improves, so log p(x, θ) — the ELBO
-    of a point estimate with q(z) exact — never decreases.
-    """
-
-    model: MarginalARHMM
-    grid_size: int = 2001
-
-    @property
-    def dynamics(self) -> ConstantTurnRate:
-        return self.model.slds.dynamics
-
-    def site_values(self, state: TurningState) -> dict[str, jax.Array]:
-        name = self.model.name
-        return {
-            f"{name}/pi0": jnp.exp(state.log_init),
-            f"{name}/P": jnp.exp(state.log_trans),
-            f"{name}/dynamics/turn_rate": state.turn_rate,
-            f"{name}/dynamics/accel_std": state.accel_std,
-        }
-
-    def params(self, state: TurningState) -> SLDSParams:
-        # the model assembles its own parameters from the sites: no second copy of ConstantTurnRate.sample
-        return self.model.params(self.site_values(state))
-
-    def init(self, rng_key: jax.Array, obs: jax.Array, mask: jax.Array | None = None) -> TurningState:
-        k = self.model.slds.num_states
-        spread = jnp.sort(0.5 * jax.random.normal(rng_key, (k,)))
-        sticky = jnp.log(jnp.full((k, k), 0.1 / max(k - 1, 1)) + (0.9 - 0.1 / max(k - 1, 1)) * jnp.eye(k))
-        return TurningState(jnp.full(k, -jnp.log(k)), sticky, spread, jnp.full(k, self.dynamics.accel_std))
-
-    def elbo(self, state: TurningState, obs: jax.Array, mask: jax.Array | None = None) -> jax.Array:
-        params = self.params(state)
-        return jnp.sum(observed_log_likelihood(self.model.slds, params, obs, mask)) + self.model.slds.log_prior(params)
-
-    def _block_objective(self, dyn: ConstantTurnRate, weights: jax.Array, prev: jax.Array, now: jax.Array):
-        """θ_k -> E_q[log p(x_t | x_{t-1}, z_t = k)] + log p(θ_k) for one state's weights [B, T-1]."""
-
-        def objective(omega: jax.Array, log_sigma: jax.Array) -> jax.Array:
-            f, q = dyn.matrices(omega, jnp.exp(log_sigma))
-            resid = now - jnp.einsum("ij,btj->bti", f, prev)
-            ll = jax.scipy.stats.multivariate_normal.logpdf(resid, jnp.zeros(4), q)
-            prior = jax.scipy.stats.norm.logpdf(omega, 0.0, dyn.turn_scale)
-            # LogNormal density of sigma itself (the model's site), not of log sigma
-            prior += jax.scipy.stats.norm.logpdf(log_sigma, jnp.log(dyn.accel_std), 0.5) - log_sigma
-            return jnp.sum(weights * ll) + prior
-
-        return objective
-
-    def update(self, state: TurningState, obs: jax.Array, mask: jax.Array | None = None) -> TurningState:
-        slds, dyn = self.model.slds, self.dynamics
-        valid = jnp.ones(obs.shape[:2], bool) if mask is None else jnp.asarray(mask, bool)
-        params = self.params(state)
-        post = jax.vmap(lambda x, v: forward_backward(state.log_init, state.log_trans, dynamics_log_lik(params, x), v))(
-            obs, valid
-        )
-        tr = slds.transitions
-        k = slds.num_states
-        first = post.marginals[:, 0].sum(0) + tr.concentration - 1.0
-        log_init = jnp.log(first / first.sum())
-        counts = post.pairwise.sum((0, 1)) + tr.concentration - 1.0 + tr.stickiness * jnp.eye(k)
-        log_trans = jnp.log(counts / counts.sum(-1, keepdims=True))
-        prev, now = obs[:, :-1], obs[:, 1:]
-        grid = jnp.linspace(-jnp.pi / dyn.dt, jnp.pi / dyn.dt, self.grid_size)
-
-        def one_state(weights, omega, sigma):
-            objective = self._block_objective(dyn, weights, prev, now)
-            log_sigma = jnp.log(sigma)
-            # the turn rate: the better of the old value and the grid's best refined by Newton
-            on_grid = jax.vmap(lambda w: objective(w, log_sigma))(grid)
-            cand = grid[jnp.argmax(on_grid)]
-            for _ in range(3):
-                cand = _newton_step(lambda w: objective(w, log_sigma), cand)
-            omega = jnp.where(objective(cand, log_sigma) > objective(omega, log_sigma), cand, omega)
-            # the noise scale: Newton in log sigma, where the objective is concave
-            for _ in range(8):
-                log_sigma = _newton_step(lambda v: objective(omega, v), log_sigma)
-            return omega, jnp.exp(log_sigma)
-
-        weights = jnp.moveaxis(post.marginals[:, 1:] * valid[:, 1:, None], -1, 0)  # [K, B, T-1]
-        omega, sigma = jax.vmap(one_state)(weights, state.turn_rate, state.accel_std)
-        return TurningState(log_init, log_trans, omega, sigma)
-
-    def bind(self, state: TurningState):
-        sites = self.site_values(state)
-        # the event dims of the model's sites: the per-state ones sit in its "states" plate
-        per_state = ("slds/dynamics/turn_rate", "slds/dynamics/accel_std")
-
-        def guide(obs=None, mask=None):
-            for name, value in sites.items():
-                numpyro.sample(name, dist.Delta(value, event_dim=0 if name in per_state else jnp.ndim(value)))
-
-        return guide
+# --- the library's own guide fits the new sub-model ---------------------------------------------
 
 
 @pytest.fixture(scope="module")
 def turning_em(turning):
     slds, x, _ = turning
-    model = MarginalARHMM(slds)
-    guide = TurningEMGuide(model)
-    result = CAVI(model, guide).run(jax.random.PRNGKey(2), 25, x, progress_bar=False)
-    return model, guide, result
+    # the observed-state rSLDS: q(x) is the data, so each Laplace-EM sweep is an exact EM iteration
+    # (forward-backward, then every part's M-step: the new dynamics' by the generic L-BFGS one)
+    guide = SLDSGuide(slds, init_restarts=2)
+    return guide, CAVI(slds, guide).run(jax.random.PRNGKey(2), 25, x, progress_bar=False)
 
 
-def test_the_new_guide_climbs_and_recovers_the_turn_rates(turning, turning_em):
-    _, x, truth = turning
-    model, _, result = turning_em
+def test_the_library_guide_fits_the_new_dynamics_and_recovers_the_turn_rates(turning, turning_em):
+    slds, x, truth = turning
+    _, result = turning_em
     losses = np.asarray(result.losses)
     assert np.all(np.diff(losses) <= 1e-6 * np.abs(losses[1:]))  # EM: -log p(x, θ) never rises
-    fit = np.sort(np.asarray(result.state.turn_rate))
-    np.testing.assert_allclose(fit, np.sort(TRUE_TURN_RATES), atol=0.1)
-    np.testing.assert_allclose(np.asarray(result.state.accel_std), 0.3, rtol=0.15)
-    log_joint_truth = float(enumerated_log_joint(model.slds)(truth, (x,)))
-    assert -losses[-1] >= log_joint_truth - 1.0
+    fit = slds.dynamics.site_values(result.state.params)  # the part's own sites at the fitted point
+    np.testing.assert_allclose(np.sort(np.asarray(fit["turn_rate"])), np.sort(TRUE_TURN_RATES), atol=0.1)
+    np.testing.assert_allclose(np.asarray(fit["accel_std"]), 0.3, rtol=0.15)
+
+    # the fit explains the data at least as well as the parameters that generated it
+    def log_joint(params):
+        return float(jnp.sum(observed_log_likelihood(slds, params, x)) + slds.log_prior(params))
+
+    assert log_joint(result.state.params) >= log_joint(MarginalARHMM(slds).params(truth)) - 1.0
 
 
-def test_the_new_guide_is_scored_by_numpyro_on_the_same_elbo(turning, turning_em):
-    _, x, _ = turning
-    model, guide, result = turning_em
-    # a point estimate: the guide's Deltas make Trace_ELBO's loss -log p(x, θ̂), deterministic
-    numpyro_loss = Trace_ELBO().loss(jax.random.PRNGKey(0), {}, model, guide.bind(result.state), x)
-    np.testing.assert_allclose(numpyro_loss, -guide.elbo(result.state, x), rtol=1e-10)
-    # and the marginal model's log joint is the SLDS's own with z enumerated by funsor
-    values = guide.site_values(result.state)
-    np.testing.assert_allclose(-numpyro_loss, enumerated_log_joint(model.slds)(values, (x,)), rtol=1e-9)
+def test_the_library_guide_fits_the_new_dynamics_behind_noisy_observations(turning):
+    """The same dynamics as the latent state of identity emissions, y = x + noise of 0.05 m and m/s:
+    Laplace-EM (q(x) Gaussian, q(z) by forward-backward) recovers the turn rates from y alone."""
+    observed, x, _ = turning
+    slds = SLDS(2, 4, dynamics=observed.dynamics, transitions=observed.transitions,
+                emissions=IdentityEmissions(noise_var=0.05**2))
+    y = x + 0.05 * jax.random.normal(jax.random.PRNGKey(3), x.shape)
+    result = CAVI(slds, SLDSGuide(slds, init_restarts=2)).run(jax.random.PRNGKey(2), 25, y, progress_bar=False)
+    fit = slds.dynamics.site_values(result.state.params)
+    np.testing.assert_allclose(np.sort(np.asarray(fit["turn_rate"])), np.sort(TRUE_TURN_RATES), atol=0.15)
+    np.testing.assert_allclose(np.sqrt(result.state.params.obs_var), 0.05, rtol=0.3)
+
+
+# --- a swap: input-driven transitions ---------------------------------------------------------------
+
+
+def signalled_model() -> SLDS:
+    # the turning rSLDS with its switches driven by an input: u_t = +1 for "turn right", -1 for "left"
+    return SLDS(
+        num_states=2,
+        latent_dim=4,
+        emissions=None,
+        transitions=RecurrentTransitions(input_dim=1, logit_scale=3.0, weight_scale=3.0),
+        dynamics=ConstantTurnRate(),
+    )
+
+
+def test_input_driven_transitions_are_a_swap_fitted_and_steered_by_their_inputs(turning):
+    _, _, truth = turning
+    model = signalled_model()
+    rng = np.random.default_rng(4)
+    flips = rng.random((8, 60)) < 0.05
+    u = jnp.asarray(np.where(np.cumsum(flips, axis=1) % 2 == 0, 1.0, -1.0)[..., None] * rng.choice([-1, 1], (8, 1, 1)))
+    sites = {
+        "slds/pi0": truth["slds/pi0"],
+        "slds/log_P": jnp.zeros((2, 2)),
+        "slds/R": jnp.zeros((2, 4)),
+        "slds/r": jnp.zeros(2),
+        "slds/W": jnp.array([[3.0], [-3.0]]),  # u = +1: state 0 (the right turn), u = -1: state 1
+        "slds/dynamics/turn_rate": truth["slds/dynamics/turn_rate"],
+        "slds/dynamics/accel_std": truth["slds/dynamics/accel_std"],
+    }
+    run = handlers.seed(handlers.substitute(model, data=sites), jax.random.PRNGKey(5))
+    x = jnp.swapaxes(handlers.trace(run).get_trace(num_sequences=8, num_steps=60, inputs=u)["slds/x"]["value"], 0, 1)
+    guide = SLDSGuide(model, init_restarts=2)
+    fit = CAVI(model, guide).run(jax.random.PRNGKey(6), 25, x, inputs=u, progress_bar=False).state.params
+    rates = np.asarray(model.dynamics.site_values(fit)["turn_rate"])
+    right = int(np.argmin(rates))  # the fitted state that turns right
+    np.testing.assert_allclose(rates[right], TRUE_TURN_RATES[0], atol=0.1)
+    # the input's pull towards the right turn, W_right - W_left (logits are identified up to a shift)
+    assert 4.0 < float(fit.W[right, 0] - fit.W[1 - right, 0]) < 8.0
+    # forecasts follow the planned inputs: a left signal over the next second turns the heading left
+    context, future = x[:, :20], jnp.concatenate([u[:, :20], jnp.full((8, 10, 1), -1.0)], axis=1)
+    paths = predict(jax.random.PRNGKey(7), guide, fit, context, 10, num_samples=50, inputs=future)
+    end = np.asarray(paths[:, :, -1, 2] + 1j * paths[:, :, -1, 3])  # [A, S] the last velocity
+    start = np.asarray(context[:, -1, 2] + 1j * context[:, -1, 3])[:, None]
+    assert np.mean(np.angle(end / start)) > 0.4  # 0.8 rad/s, from the first or second step on
 
 
 def turning_spec(train, test=None):
     """The user's variant as a comparison model: z summed out inside the model, so every algorithm
-    scores one log joint; the new CAVI guide is the MAP-EM row."""
+    scores one log joint; the library's Laplace-EM guide (exact EM on the observed state) is the
+    MAP-EM row, and its initialisation is every algorithm's start."""
     model = MarginalARHMM(turning_model())
-    guide = TurningEMGuide(model)
+    # four segmentation restarts, the best kept: on a few short sequences one segmentation can leave a
+    # state no sequence starts in, whose pi0 EM then never raises from 0 (SVI can)
+    guide = SLDSGuide(model.slds, init_restarts=4)
 
     def pointwise(values, args):
         return observed_log_likelihood(model.slds, model.params(values), args[0])
