@@ -84,10 +84,10 @@ class SLDSGuide:
         newton_steps: Newton steps of the Laplace update per sweep (warm-started: one tracks the mode).
         lbfgs_steps: L-BFGS iterations per sweep of the M-steps that are not closed form (the
             recurrent transitions'; a dynamics part without a closed form of its own).
-        init_arhmm_iters: EM iterations of the ARHMM fitted to the PCA states at initialisation.
+        init_arhmm_iters: EM iterations of the ARHMM fitted to the start states at initialisation.
         init_kmeans_iters: Lloyd iterations of the k-means segmentation that starts the ARHMM.
         init_restarts: k-means + ARHMM restarts at initialisation (vmapped, seeds split from the
-            ``init`` key); the one with the best exact ARHMM log joint on the PCA states is kept.
+            ``init`` key); the one with the best exact ARHMM log joint on the start states is kept.
         fixed_params: skip the M-step (E-steps only: held-out scoring and prediction at fitted parameters).
         orthogonal_sweeps: iterations of an emissions M-step that is not closed form (the orthogonal
             emissions' majorisation sweeps; warm-started from the last C, so a few suffice).
@@ -349,13 +349,14 @@ class SLDSGuide:
     def init(
         self, rng_key: jax.Array, obs: jax.Array, mask: jax.Array | None = None, inputs: jax.Array | None = None
     ) -> SLDSState:
-        """PCA states -> k-means segmentation of (x_t, x_t - x_{t-1}) -> ARHMM EM on the PCA states
-        (the same transitions, exact E-step) -> q(x) centred on the PCA states
-        (the emissions' precision per step; the first ``update`` begins with the Laplace step).
+        """Start states (the emissions part's ``initial_states``: PCA, or the data) -> k-means
+        segmentation of (x_t, x_t - x_{t-1}) -> ARHMM EM on the start states (the same parts' M-steps,
+        exact E-step) -> q(x) centred on the start states (the emissions' precision per step; the
+        first ``update`` begins with the Laplace step).
 
         The segmentation is the step that lands in local optima (two true states merged into one
         cluster, which EM then never splits), so it is restarted ``init_restarts`` times side by side
-        (vmapped) and the restart with the best exact ARHMM objective (log p(x_PCA | θ) + log p(θ),
+        (vmapped) and the restart with the best exact ARHMM objective (log p(x_start | θ) + log p(θ),
         z summed out) is kept. That costs only observed-state EM, not full Laplace-EM runs. Seeded by
         ``rng_key`` (the k-means seeds and the MC draws), so reproducible; run several keys with
         ``CAVI.run(..., num_restarts=)`` to also restart the Laplace-EM and keep the best ELBO.
@@ -368,12 +369,12 @@ class SLDSGuide:
         if self.init_restarts == 1:
             state = self._arhmm(self._start(rng_key, obs, valid), obs, valid, u)
         else:
-            key_km, key_sweeps, x0, emissions = self._pca_start(rng_key, obs, valid)
+            key_km, key_sweeps, x0, emissions = self._start_states(rng_key, obs, valid)
             # the same segmentation, vmapped over its k-means seeds
             states = jax.vmap(
                 lambda kk: self._arhmm(self._segmentation_start(kk, key_sweeps, x0, emissions, valid), obs, valid, u)
             )(flat_random.split(key_km, self.init_restarts))
-            # exact for the observed-state variant (no Monte Carlo): the ARHMM's log joint of the PCA states
+            # exact for the observed-state variant (no Monte Carlo): the ARHMM's log joint of the start states
             arhmm = SLDSGuide(SLDS(m.num_states, m.latent_dim, transitions=m.transitions, dynamics=m.dynamics,
                                    emissions=None))
             scores = jax.vmap(lambda s: arhmm.elbo(s, x0, valid, u))(states)
@@ -386,12 +387,12 @@ class SLDSGuide:
         mean, cov, cross, logdet, chol = emission_belief(state.params, state.x_mean, valid)
         return state._replace(x_mean=mean, x_cov=cov, x_cross=cross, x_logdet=logdet, x_chol=chol)
 
-    def _pca_start(
+    def _start_states(
         self, rng_key: jax.Array, obs: jax.Array, valid: jax.Array
     ) -> tuple[jax.Array, jax.Array, jax.Array, tuple[jax.Array, jax.Array, jax.Array]]:
-        """The keys of the k-means seeds and of the sweeps, the PCA states x0 [B, T, D] (the data for
-        the observed-state variant, zero at padded steps) and the emissions (C [N, D], d [N], noise
-        variances [N]) they imply."""
+        """The keys of the k-means seeds and of the sweeps, the start states x0 [B, T, D] (the data for
+        the observed-state variant; the emissions part's otherwise, zero at padded steps) and the
+        emissions (C [N, D], d [N], noise variances [N]) they imply."""
         m = self.model
         d = m.latent_dim
         key_km, _, key_sweeps = flat_random.split(rng_key, 3)
@@ -403,7 +404,7 @@ class SLDSGuide:
     def _start(self, rng_key: jax.Array, obs: jax.Array, valid: jax.Array) -> SLDSState:
         """The state the initialisation's ARHMM starts from (one segmentation restart, seeded as the
         first of ``init``'s restart seeds)."""
-        key_km, key_sweeps, x0, emissions = self._pca_start(rng_key, obs, valid)
+        key_km, key_sweeps, x0, emissions = self._start_states(rng_key, obs, valid)
         return self._segmentation_start(flat_random.split(key_km, 1)[0], key_sweeps, x0, emissions, valid)
 
     def _segmentation_start(
@@ -414,7 +415,7 @@ class SLDSGuide:
         emissions: tuple[jax.Array, jax.Array, jax.Array],
         valid: jax.Array,
     ) -> SLDSState:
-        """The ARHMM's start on the PCA states ``x0`` [B, T, D]: q(z) a k-means segmentation of
+        """The ARHMM's start on the start states ``x0`` [B, T, D]: q(z) a k-means segmentation of
         (x_t, x_t - x_{t-1}) (segments of similar affine dynamics), q(x) a point mass on x0. The first
         ARHMM iteration is then the hard segmentation's M-step. ``emissions`` (C, d, noise variances)
         and the sweeps' key ``key_sweeps`` are already the state's: the ARHMM reads neither."""
@@ -423,7 +424,7 @@ class SLDSGuide:
         b_, t_ = valid.shape
         p0 = start_params(k, d, self.model.transitions.input_dim, emissions)
         # The ARHMM's EM steps are the sweep's own q(z) and parameter steps (:meth:`_em_iteration`) at a
-        # q(x) that is a point mass on the PCA states, in the sweep's shapes; the zero covariances are
+        # q(x) that is a point mass on the start states, in the sweep's shapes; the zero covariances are
         # hidden from XLA's constant folding, so that the kernels are the sweep's.
         zeros_cov = jax.lax.optimization_barrier(jnp.zeros((b_, t_, d, d), x0.dtype))
         eye_chol = BlockCholesky(zeros_cov + jnp.eye(d, dtype=x0.dtype), zeros_cov[:, 1:])
