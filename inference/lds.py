@@ -122,8 +122,7 @@ def block_covariances(chol: BlockCholesky) -> tuple[jax.Array, jax.Array]:
     Sigma_{t+1,t} = -Sigma_{t+1,t+1} G_t and Sigma_{t,t} = P_t - G_t^T Sigma_{t+1,t}, with
     G_t = L_{t+1,t} L_t^{-1} and P_t = (L_t L_t^T)^{-1}. G and P do not depend on the recursion, so they
     are formed for every step at once, outside the scan, which is left two D x D products per step
-    (300 chains of 91 steps, D = 4, float32: 3.2 ms against 3.6 ms with the inverse of L_t and four
-    products inside the scan, medians of interleaved calls). P_t + G_t^T Sigma_{t+1} G_t is a sum of
+    (fewer than with the inverse of L_t inside it: bench/README.md). P_t + G_t^T Sigma_{t+1} G_t is a sum of
     positive semi-definite terms, as the covariance must be.
     """
     l_inv = lower_inverse(chol.diag)
