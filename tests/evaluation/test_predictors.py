@@ -1,5 +1,5 @@
 """most_likely: a trajectory mixture's single future is its heaviest component's path; per-step
-summaries give each step's density mode."""
+summaries give each step's density mode. SLDSPredictor: a thin user of the library's rSLDS fit."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -27,3 +27,31 @@ def test_per_step_summaries_give_each_steps_mode():
     got = np.asarray(most_likely(Prediction(mix, 8, step_mixtures=True)))
     np.testing.assert_allclose(got, mixture_mode(mix))
     assert np.linalg.norm(got[0, 0] - [3.0, 1.0]) < 0.1 and np.linalg.norm(got[0, 1] - [4.0, 1.0]) < 0.1
+
+
+def test_the_rslds_predictor_is_the_library_fit_and_takes_the_old_kind_strings():
+    """SLDSPredictor fits through navsds.inference.slds_fit (the same parameters as calling it), and
+    the kind strings of before the parts were classes still work, with a DeprecationWarning."""
+    import jax
+    import pytest
+
+    from navsds.datasets.selection import egocentric_selection, select_trajectories
+    from navsds.datasets.synthetic import generate_scenes
+    from navsds.evaluation.predictors import SLDSPredictor, TrajectorySet
+    from navsds.inference.slds_fit import fit_kinematic_slds
+    from navsds.models.slds_transitions import RecurrentOnlyTransitions
+
+    tracks, _ = egocentric_selection(select_trajectories(generate_scenes(2, 0), "pedestrian", steps=30))
+    train = TrajectorySet(tracks.positions, tracks.velocities)
+    settings = {"num_states": 2, "iters": 2, "init_restarts": 1, "init_arhmm_iters": 2}
+    key = jax.random.PRNGKey(0)
+    fitted = SLDSPredictor(transitions=RecurrentOnlyTransitions(), **settings).fit(train, key)
+    direct = fit_kinematic_slds(
+        key, train, num_states=2, transitions=RecurrentOnlyTransitions(), num_sweeps=2, init_restarts=1,
+        init_arhmm_iters=2, progress_bar=False,
+    )  # fmt: skip
+    np.testing.assert_array_equal(fitted.params.A, direct.params.A)
+    np.testing.assert_array_equal(fitted.scale, direct.scale)
+    with pytest.warns(DeprecationWarning, match="Transitions"):
+        old = SLDSPredictor(transitions="recurrent_only", **settings).fit(train, key)
+    np.testing.assert_array_equal(old.params.A, fitted.params.A)
