@@ -192,7 +192,8 @@ class LinearGaussianDynamics(ABC):
         sites of ``params``, on :func:`expected_complete_log_lik` plus the log density of the part's
         own sample sites, over the sites mapped to unconstrained space by numpyro's transforms (each
         site's support). A generalised EM step: it raises the objective, warm-started every sweep.
-        The MAP is that of the sites' density (no Jacobian), as the ELBO scores it."""
+        The MAP is that of the sites' density (no Jacobian), as the ELBO scores it. Each site's support
+        must be fixed by the hyperparameters (not move with another site's value)."""
         k, d = params.A.shape[0], params.A.shape[-1]
         values = self.site_values(params)
         transforms = self._site_transforms(values, k, d)
