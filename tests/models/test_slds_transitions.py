@@ -135,7 +135,7 @@ def test_the_mode_probabilities_are_the_stationary_distribution_of_the_chain_fro
 
 def test_mode_logits_are_checked_for_what_the_part_can_weigh():
     stationary = StationaryTransitions()
-    stationary.check_mode_logits(np.log(np.array([[0.5, 0.5], [1.0, 0.0]])), "x")  # -inf: probability 0
+    stationary.check_mode_logits(np.array([[np.log(0.5), np.log(0.5)], [0.0, -np.inf]]), "x")  # -inf: probability 0
     with pytest.raises(ValueError, match="x: the mode chain has no unique stationary distribution"):
         stationary.check_mode_logits(np.where(np.eye(2) > 0, 0.0, -np.inf), "x")
     with pytest.raises(ValueError, match="x has a non-finite value"):
