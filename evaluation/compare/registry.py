@@ -120,7 +120,7 @@ MODELS: dict[str, ModelBuilder] = {}
 
 #: Built-in models whose builders live in their own modules (they import this one), imported on first use.
 MODEL_MODULES: dict[str, str] = {
-    "rslds": "navsds.evaluation.compare_rslds",
+    "rslds": "navsds.evaluation.compare.rslds_spec",
     "slots": "navsds.evaluation.compare_slots",
 }
 

@@ -28,6 +28,7 @@ from navsds.evaluation.predictors import (
     most_likely,
 )
 from navsds.evaluation.trajectory_splits import TrajectorySet
+from navsds.models.slds_transitions import RecurrentTransitions
 
 log = logging.getLogger(__name__)
 
@@ -165,7 +166,7 @@ def _predictor(name: str, config: ETHUCYConfig) -> Any:
         )
     return SLDSPredictor(
         config.num_states,
-        "recurrent",
+        RecurrentTransitions(),
         "observed",
         config.rslds_iters,
         config.rslds_restarts,

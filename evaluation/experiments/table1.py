@@ -35,6 +35,7 @@ from navsds.evaluation.predictors import (
     SLDSPredictor,
 )
 from navsds.evaluation.trajectory_splits import AgentSplit, SplitConfig, split_agents, trajectory_set
+from navsds.models.slds_transitions import RecurrentOnlyTransitions, RecurrentTransitions
 from navsds.models.trajectory_mixture import TrajectoryMixture
 
 log = logging.getLogger(__name__)
@@ -137,7 +138,7 @@ def _predictor(name: str, config: Table1Config) -> Any:
         return GMMPredictor(config.num_components, "full", config.gmm_sweeps, config.gmm_restarts)
     if name == "cGMM":
         return ConditionalGMMPredictor(config.num_components, config.gmm_sweeps, config.gmm_restarts, config.cgmm_steps)
-    transitions = "recurrent_only" if name == "rSLDS-ro" else "recurrent"
+    transitions = RecurrentOnlyTransitions() if name == "rSLDS-ro" else RecurrentTransitions()
     return SLDSPredictor(
         config.num_states,
         transitions,

@@ -17,7 +17,7 @@ from numpyro import handlers
 from numpyro.infer.util import log_density
 
 from navsds.inference.cavi import CAVI
-from navsds.inference.guides.slds import SLDSGuide, expected_dynamics_log_lik
+from navsds.inference.guides.laplace_em import SLDSGuide
 from navsds.inference.lds import (
     LinearGaussianChain,
     block_cholesky,
@@ -25,7 +25,11 @@ from navsds.inference.lds import (
     block_sample,
     kalman_smoother,
 )
-from navsds.models.slds import SLDS, GaussianEmissions, SLDSParams, Transitions, dynamics_log_lik
+from navsds.models.slds import SLDS, sample_step
+from navsds.models.slds_emissions import IdentityEmissions, OrthogonalEmissions, noise_from_residual_lag
+from navsds.models.slds_linear_dynamics import dynamics_log_lik, expected_dynamics_log_lik
+from navsds.models.slds_params import SLDSParams
+from navsds.models.slds_transitions import RecurrentTransitions, StationaryTransitions
 
 BENCH = Path("/work/shared/bench/rslds_small_recurrent.npz")
 BENCH_K10 = Path("/work/shared/bench/rslds_full_recurrent.npz")
@@ -52,7 +56,7 @@ def _single_state_case():
         obs_var=jnp.array([0.1, 0.2, 0.3]),
     )
     y = jnp.asarray(rng.normal(size=(2, t, n)))
-    guide = SLDSGuide(SLDS(1, d, n, transitions=Transitions("stationary")), fixed_params=True)
+    guide = SLDSGuide(SLDS(1, d, n, transitions=StationaryTransitions()), fixed_params=True)
     # jitted: eager dispatch of the Newton / smoother scans costs more than compiling them
     state = jax.jit(lambda k: guide.update(guide.init_from_params(k, p, y), y))(jax.random.PRNGKey(0))
     return p, y, guide, state
@@ -100,7 +104,7 @@ def fit_k4(dtype) -> tuple[dict, object, np.ndarray]:
     interpreter): (data, the CAVI result, ELBO per step after each sweep)."""
     data = np.load(BENCH)
     y = jnp.asarray(data["y_train"][:25], dtype)
-    model = SLDS(4, 4, 4, transitions=Transitions("recurrent"))
+    model = SLDS(4, 4, 4, transitions=RecurrentTransitions())
     # four seeded segmentation restarts inside init: a single k-means start merges two true states
     # for some seeds (accuracy ~0.76), and the best ARHMM objective picks a start that does not
     guide = SLDSGuide(model, num_samples=4, init_arhmm_iters=10, init_restarts=4)
@@ -142,7 +146,7 @@ def test_a_float32_fit_is_finite_and_as_good_as_the_float64_one(k4_fit):
     an unvisited state had pi0 = 0 and the Dirichlet prior's 0 log 0 was NaN."""
     code = (
         "import json, jax.numpy as jnp\n"
-        "from tests.inference.test_slds_guide import fit_k4\n"
+        "from tests.inference.test_laplace_em import fit_k4\n"
         "_, fit, elbos = fit_k4(jnp.float32)\n"
         "print(json.dumps({'dtype': str(fit.state.x_mean.dtype), 'elbos': elbos.tolist()}))\n"
     )
@@ -170,7 +174,7 @@ def test_recovers_the_k10_rslds_dynamics_and_recurrence_from_its_states():
 
     data = np.load(BENCH_K10)
     x = jnp.asarray(data["x_train"])
-    model = SLDS(10, 4, 4, transitions=Transitions("recurrent"), emissions=None)
+    model = SLDS(10, 4, 4, transitions=RecurrentTransitions(), emissions=None)
     guide = SLDSGuide(model, lbfgs_steps=3, init_arhmm_iters=10, init_restarts=6)
     fit = CAVI(model, guide).run(jax.random.PRNGKey(0), 25, x, progress_bar=False)
     p = jax.tree_util.tree_map(np.asarray, fit.state.params)
@@ -210,8 +214,8 @@ def _orthogonal_case(rng, b_count=30, t_count=60, n=5):
 def test_orthogonal_emissions_recover_the_subspace_and_the_noise():
     # measured: C^T C = I to 2e-16, largest error of C C^T 0.0034, noise variances 0.0097-0.0102
     y, c = _orthogonal_case(np.random.default_rng(0))
-    model = SLDS(2, 2, 5, transitions=Transitions("stationary"),
-                 emissions=GaussianEmissions(kind="orthogonal", noise_var=0.01))
+    model = SLDS(2, 2, 5, transitions=StationaryTransitions(),
+                 emissions=OrthogonalEmissions(noise_var=0.01))
     fit = CAVI(model, SLDSGuide(model, init_restarts=2)).run(jax.random.PRNGKey(0), 15, jnp.asarray(y),
                                                               progress_bar=False)
     c_fit = np.asarray(fit.state.params.C)
@@ -230,14 +234,14 @@ def test_the_orthogonal_c_step_beats_every_random_orthonormal_c():
     n, d, b_count, t_count = 4, 2, 3, 20
     mean = rng.normal(size=(b_count, t_count, d))
     spread = rng.normal(size=(b_count, t_count, d, d)) * 0.3
-    exx = np.einsum("bti,btj->btij", mean, mean) + np.einsum("btik,btjk->btij", spread, spread)
+    cov = np.einsum("btik,btjk->btij", spread, spread)
+    exx = np.einsum("bti,btj->btij", mean, mean) + cov
     y = mean @ rng.normal(size=(d, n)) + rng.normal(size=(b_count, t_count, n))
     w = np.ones((b_count, t_count))
-    em = GaussianEmissions(kind="orthogonal", noise_var=0.5)
-    model = SLDS(1, d, n, emissions=em)
-    guide = SLDSGuide(model, orthogonal_sweeps=400)
+    em = OrthogonalEmissions(noise_var=0.5)
     start = SLDSParams(*[jnp.zeros(1)] * 9, C=jnp.eye(n, d), d=jnp.zeros(n), obs_var=jnp.ones(n))
-    c_ours, d_ours, var_ours = guide._orthogonal_emission_m_step(exx, mean, y, w, start)
+    fit = em.m_step(em.statistics(mean, cov, y, w), start, 400)
+    c_ours, d_ours, var_ours = fit.C, fit.d, fit.obs_var
 
     def objective(c, var):
         # the expected log joint in (C, d, noise) at the optimal d, with the Gamma and Normal priors
@@ -307,8 +311,9 @@ def test_the_dynamics_m_step_is_the_map_of_the_expected_log_joint(k4_fit):
     reduction of the second moments) is a stationary point of E_q[log p(x, z | θ)] + log p(θ): the
     gradients vanish, in the prior's own parameterisation (precisions), at a fitted q(z), q(x)."""
     state = k4_fit[1].state
-    model = SLDS(4, 4, 4, transitions=Transitions("recurrent"))
-    new = SLDSGuide(model)._dynamics_m_step(state)
+    model = SLDS(4, 4, 4, transitions=RecurrentTransitions())
+    stats = model.dynamics.statistics(state.marginals, state.x_mean, state.x_cov, state.x_cross)
+    new = model.dynamics.m_step(stats, state.params)
 
     def objective(A, b, prec, init_mean, init_prec):
         p = new._replace(A=A, b=b, Q=jnp.linalg.inv(prec), init_mean=init_mean, init_cov=jnp.linalg.inv(init_prec))
@@ -330,8 +335,6 @@ def test_the_lag_one_residual_correlation_reads_the_observation_noise():
     # Noisy states x0 = x + e of a known linear system: the one-step residuals of the true dynamics
     # are correlated at lag one by -A S, whatever the dynamics noise; the estimate recovers S's
     # diagonal (in the observation frame C) to sampling error.
-    from navsds.inference.guides.slds import _noise_from_residual_lag
-
     rng = np.random.default_rng(3)
     b_count, t_count, d = 200, 80, 3
     angle = 0.1
@@ -349,7 +352,7 @@ def test_the_lag_one_residual_correlation_reads_the_observation_noise():
         init_mean=jnp.zeros((1, d)), init_cov=jnp.eye(d)[None], A=jnp.asarray(a)[None], b=jnp.asarray(bias)[None],
         Q=0.01 * jnp.eye(d)[None], C=jnp.asarray(q), d=jnp.zeros(d), obs_var=jnp.ones(d),
     )
-    got = _noise_from_residual_lag(params, jnp.ones((b_count, t_count, 1)), jnp.asarray(x0),
+    got = noise_from_residual_lag(params, jnp.ones((b_count, t_count, 1)), jnp.asarray(x0),
                                    jnp.ones((b_count, t_count), bool), jnp.asarray(q))
     want = np.einsum("nd,d,nd->n", q, noise, q)
     np.testing.assert_allclose(got, want, rtol=0.12)
@@ -365,7 +368,7 @@ def test_initialisation_finds_the_observation_noise_when_pca_keeps_every_directi
     # measured 0.0247-0.0360, 49-72 % of the truth): the start is within a factor 2.5, where EM takes
     # over, instead of 13x too small.
     data = np.load(BENCH_K10)
-    model = SLDS(10, 4, 4, transitions=Transitions("recurrent"))
+    model = SLDS(10, 4, 4, transitions=RecurrentTransitions())
     state = jax.jit(SLDSGuide(model).init)(jax.random.PRNGKey(0), jnp.asarray(data["y_train"]))
     true_var = data["emission_var"][0]
     assert np.all(state.params.obs_var > 0.4 * true_var) and np.all(state.params.obs_var < 1.5 * true_var)
@@ -376,8 +379,6 @@ def _input_driven_case(seed=0, num_sequences=40, num_steps=60):
     2 nats against a stickiness of 1 nat, no recurrence on x. Returns (true params, x [B, T, 2],
     u [B, T, 1], z [B, T]). (A contrast of 6 makes switches against the input so rare, ~20 in the
     2400 steps, that its estimate is off by 40 % from sampling alone.)"""
-    from navsds.models.slds import sample_step
-
     def rot(a):
         return np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
 
@@ -406,7 +407,7 @@ def _input_driven_case(seed=0, num_sequences=40, num_steps=60):
 
     def step(carry, inp):
         key, u_t = inp
-        z, x = sample_step(key, p, "recurrent", *carry, u_t)
+        z, x = sample_step(key, p, RecurrentTransitions(), *carry, u_t)
         return (z, x), (z, x)
 
     steps = (jax.random.split(key_steps, num_steps - 1), jnp.swapaxes(u[:, 1:], 0, 1))
@@ -423,11 +424,11 @@ def test_recovers_the_input_weights_of_an_input_driven_rslds(observed):
     contrast W_0 - W_1 (softmax logits are identified only up to a shift shared by the states)
     come back, and a fit told nothing of the inputs explains the data worse."""
     truth, x, u, z = _input_driven_case()
-    emissions = None if observed else GaussianEmissions(kind="identity", noise_var=0.01)
+    emissions = None if observed else IdentityEmissions(noise_var=0.01)
     y = x if observed else x + 0.1 * jax.random.normal(jax.random.PRNGKey(5), x.shape)
     # the fit told nothing of the inputs sees them all zero: W u_t = 0, so it is the input-free rSLDS
     # (up to the constant normaliser of W's prior, 2 nats), and it reuses the first fit's compiled program
-    model = SLDS(2, 2, transitions=Transitions("recurrent", input_dim=1), emissions=emissions)
+    model = SLDS(2, 2, transitions=RecurrentTransitions(input_dim=1), emissions=emissions)
     cavi = CAVI(model, SLDSGuide(model, init_restarts=2))
     fits = {m: cavi.run(jax.random.PRNGKey(1), 20, y, progress_bar=False, inputs=u * m) for m in (1, 0)}
     fit = fits[1]
@@ -454,7 +455,7 @@ def test_init_ends_with_a_proper_belief_that_the_first_sweep_improves():
     rng = np.random.default_rng(5)
     y = jnp.asarray(np.cumsum(rng.normal(size=(6, 30, 3)), axis=1))
     mask = jnp.arange(30)[None] < jnp.array([30, 30, 25, 30, 20, 30])[:, None]
-    model = SLDS(2, 2, 3, transitions=Transitions("recurrent"))
+    model = SLDS(2, 2, 3, transitions=RecurrentTransitions())
     guide = SLDSGuide(model)
     state = jax.jit(guide.init)(jax.random.PRNGKey(0), y, mask)
     p = state.params
@@ -476,7 +477,7 @@ def test_cavis_step_runs_the_initialisation_and_the_sweep_as_init_then_update():
     rng = np.random.default_rng(5)
     y = jnp.asarray(np.cumsum(rng.normal(size=(6, 30, 3)), axis=1))
     mask = jnp.arange(30)[None] < jnp.array([30, 30, 25, 30, 20, 30])[:, None]
-    guide = SLDSGuide(SLDS(2, 2, 3, transitions=Transitions("recurrent")), init_arhmm_iters=5)
+    guide = SLDSGuide(SLDS(2, 2, 3, transitions=RecurrentTransitions()), init_arhmm_iters=5)
     key = jax.random.PRNGKey(0)
 
     @jax.jit
