@@ -8,22 +8,21 @@ of ``--repeats`` rounds, with the JAX and shapely rounds interleaved so that bot
 for single-frame calls also the fastest single call (``*_best_call_s``), which on a loaded machine is
 the cost of a call that was not preempted.
 
-- navsds: ``jax.jit(OcclusionPolygons.hidden)`` one frame per call (device arrays in, block until
-  ready; ``navsds_numpy_io_s`` adds the numpy -> device -> numpy copies a caller without JAX
-  arrays pays), and ``hidden_over_time`` over ``--frames`` frames per call, ``--calls`` calls back to
-  back per round: a round of shapely is ``--frames`` frames back to back, so both are timed warm, on
-  the same footing. The first batched call of a round runs on caches and a core that the other cases
-  left cold; it is reported apart (``navsds_first_call_s``, median over rounds): measured 1.4-1.6x
-  the warm calls' time.
+- navsds: ``OcclusionPolygons``' field (the polygons) and ``hidden``, jitted, one frame per call
+  (device arrays in, block until ready; ``navsds_numpy_io_s`` adds the numpy -> device -> numpy
+  copies a caller without JAX arrays pays), and :func:`~navsds.models.visibility.hidden_over_time`
+  over ``--frames`` frames per call, ``--calls`` calls back to back per round: a round of shapely is
+  ``--frames`` frames back to back, so both are timed warm, on the same footing. The first batched
+  call of a round runs on caches and a core that the other cases left cold; it is reported apart
+  (``navsds_first_call_s``, median over rounds).
 - shapely (the baseline, float64): shapely 2 used vectorised, which is its fastest fair use:
   the same polygons as :func:`~navsds.models.visibility.shapely_polygons` (tangent corners = the
   ego's neighbours on the convex hull of the ego and the box) built with one call per step for all
   boxes, then one ``STRtree.query(points, predicate="within")`` (strict interior, as
-  ``contains_xy``). Measured: the tree query beats a broadcast ``contains_xy`` over all
-  polygon x point pairs by about 5x at this size, prepared or not. ``baseline_loop_s`` times
-  :func:`~navsds.models.visibility.shapely_hidden` (a Python loop over the boxes, then
-  ``contains_xy`` per polygon), the baseline of earlier runs: about 5x slower than the vectorised
-  use, so the speedups quoted against it were flattered by that much (``speedup_vs_loop``).
+  ``contains_xy``; faster at this size than a broadcast ``contains_xy``, bench/README.md).
+  ``baseline_loop_s`` times :func:`~navsds.models.visibility.shapely_hidden` (a Python loop over the
+  boxes, then ``contains_xy`` per polygon), the baseline of earlier runs, slower than the vectorised
+  use, so the speedups quoted against it were flattered (``speedup_vs_loop``).
 
 ``--x64`` runs JAX in float64 (default: JAX's float32, what a user gets unless they enable x64).
 ``--threads 1`` (default) keeps XLA on one thread and the process on one core, like shapely
@@ -117,7 +116,7 @@ def main() -> None:
     import jax.numpy as jnp
 
     jax.config.update("jax_enable_x64", args.x64)
-    from navsds.models.visibility import BoxOccluders, OcclusionPolygons, occlusion_polygons, shapely_hidden
+    from navsds.models.visibility import OcclusionPolygons, hidden_over_time, occlusion_polygons, shapely_hidden
 
     rng = np.random.default_rng(0)
     ego, boxes, points = _frames(rng, args.frames, args.vehicles, args.points)
@@ -126,8 +125,8 @@ def main() -> None:
     model = OcclusionPolygons(reach=args.reach)
     dtype = jnp.float64 if args.x64 else jnp.float32
 
-    one = jax.jit(lambda e, b, v, p: model.hidden(e, BoxOccluders(b, v), p))
-    many = jax.jit(lambda e, b, v, p: model.hidden_over_time(e, BoxOccluders(b, v), p))
+    one = jax.jit(lambda e, b, v, p: model.hidden(model.field(e, model.occluders(b, v)), p))
+    many = jax.jit(lambda e, b, v, p: hidden_over_time(model, e, model.occluders(b, v), p))
     device = [tuple(jnp.asarray(x[i], bool if x.dtype == bool else dtype) for x in (ego, boxes, valid, points))
               for i in range(n)]
     stacked = tuple(jnp.asarray(x, bool if x.dtype == bool else dtype) for x in (ego, boxes, valid, points))

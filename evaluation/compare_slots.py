@@ -3,11 +3,12 @@
 ``run_comparison("slots", train)`` (:mod:`navsds.evaluation.compare`) fits one step of
 :class:`~navsds.models.scene.SceneModel` — ego, N observed objects, M possibly hidden pedestrian slots
 (existence ``I_m``, Gaussian-sum component ``z_m``, position ``s_m``), L observation slots with their
-association ``c_l`` — given the step's prior :class:`~navsds.models.association.SlotPrior`.
+association ``c_l`` — given the step's prior :class:`~navsds.models.association.SlotPrior`. The sites
+are named by the model's scopes (e.g. ``scene/slots/state_0``); below they are named by their last part.
 
 The latent variables are the step's states, not global parameters. The discrete ones (``I_m``,
 ``z_m``, ``c_l``) are enumerated everywhere (``TraceEnum_ELBO(max_plate_nesting=1)``, funsor for NUTS
-and the scores); the comparison is over the continuous pedestrian positions ``slots/state_m`` [2]
+and the scores); the comparison is over the continuous pedestrian positions ``state_m`` [2]
 (metres), which exist for ``spread < 1`` only (``spread = 1`` makes the positions point masses on the
 Gauss-Hermite nodes: nothing continuous is left, and :func:`slots_spec` refuses it). Rows:
 
@@ -66,15 +67,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import numpyro.distributions as dist
+from numpyro import handlers
 
 from navsds.datasets.types import Scene
 from navsds.evaluation.compare import ModelSpec, register_model
-from navsds.evaluation.experiments.occlusion import slot_labels
+from navsds.evaluation.slot_labels import slot_labels
 from navsds.inference.guides.slots import SlotsGuide, SlotsQState, posterior
 from navsds.inference.slot_filter import SlotBelief, SlotFilter
 from navsds.models.association import PDA, PedestrianSlots, SlotPrior
 from navsds.models.scene import SceneInputs, SceneModel, StepInputs
-from navsds.models.visibility import points_hidden
 from navsds.numerics.constants import is_possible
 
 #: The comparison's default scene model: the 2 closest objects, one slot per occlusion region (M = L = 2).
@@ -101,14 +102,21 @@ def comparison_model(
     return SceneModel(slots, num_objects=num_objects)
 
 
-def _site_names(model: SceneModel) -> tuple[list[str], list[str]]:
-    """(continuous position sites, discrete enumerated sites) of one step of ``model``."""
-    slots, m = model.pedestrians, model.num_slots
-    states = [f"{slots.name}/state_{j}" for j in range(m)]
-    discrete = [f"{slots.name}/exists_{j}" for j in range(m)] + [f"{slots.name}/component_{j}" for j in range(m)]
-    if m > 1:  # one slot: the association is certain and the model emits no site
-        discrete.append(f"{slots.association.name}/assoc")
-    return states, discrete
+def _site_names(model: SceneModel, inputs: StepInputs, prior: SlotPrior) -> tuple[list[str], list[str]]:
+    """(continuous position sites ``.../state_m`` in slot order, discrete enumerated sites) of one step
+    of ``model``, as its scopes name them (read from an abstract trace: no compile)."""
+    names: dict[str, bool] = {}
+
+    def record(key: jax.Array) -> int:
+        trace = handlers.trace(handlers.seed(model, key)).get_trace(inputs, prior)
+        for name, site in trace.items():
+            if site["type"] == "sample" and not site["is_observed"]:
+                names[name] = site["infer"].get("enumerate") == "parallel"
+        return 0
+
+    jax.eval_shape(record, jax.random.PRNGKey(0))
+    states = [name for name, discrete in names.items() if not discrete]
+    return states, [name for name, discrete in names.items() if discrete]
 
 
 def _configurations(m: int) -> np.ndarray:
@@ -123,7 +131,7 @@ def existence_log_joint(model: SceneModel, positions: jax.Array, inputs: StepInp
     mixtures ``prod_l sum_m (1/M) g(o_l | I_m, s_m)``), so its logsumexp is log p(o_t | s)."""
     pda = model.pedestrians.association
     m = positions.shape[0]
-    visible = ~points_hidden(model.polygons(inputs), positions)  # [M]
+    visible = ~model.visibility.hidden(model.visibility_field(inputs), positions)  # [M]
     configs = jnp.asarray(_configurations(m))
     pair = pda.slot_log_likelihood(inputs.flag, inputs.obs, inputs.ego, configs & visible[None], positions)  # [C, L, M]
     obs = jnp.sum(jax.nn.logsumexp(pair, axis=-1) - jnp.log(m), axis=-1)  # [C]
@@ -136,8 +144,8 @@ def existence_probabilities(
     model: SceneModel, draws: Mapping[str, jax.Array], inputs: StepInputs, prior: SlotPrior
 ) -> jax.Array:
     """[M] P(I_m = 1 | o_t) ~ mean_s P(I_m = 1 | s_s, o_t) from position draws ``draws``
-    (``slots/state_m`` -> [S, 2]): each draw's exact conditional, averaged (Rao-Blackwellised)."""
-    states, _ = _site_names(model)
+    (``.../state_m`` -> [S, 2]): each draw's exact conditional, averaged (Rao-Blackwellised)."""
+    states, _ = _site_names(model, inputs, prior)
     pos = jnp.stack([jnp.asarray(draws[name]) for name in states], axis=1)  # [S, M, 2]
     configs = jnp.asarray(_configurations(len(states)), pos.dtype)
 
@@ -210,7 +218,7 @@ def slots_spec(
     guide = SlotsGuide(model)
     guide.check_input(inputs, prior)
     m, l_slots, k = model.num_slots, model.num_obs_slots, model.pedestrians.num_components
-    states, discrete = _site_names(model)
+    states, discrete = _site_names(model, inputs, prior)
     valid = np.asarray(is_possible(prior.logit_exists))  # padding slots (no region) never exist: not scored
     if occupied is not None:
         occupied = np.asarray(occupied, bool)

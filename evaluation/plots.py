@@ -12,7 +12,7 @@ import numpy as np
 from matplotlib.patches import Polygon as PatchPolygon
 
 from navsds.datasets.types import Scene
-from navsds.evaluation.occlusion import scene_boxes
+from navsds.models.sensor import scene_boxes
 from navsds.models.visibility import box_corners_numpy, shapely_hidden, shapely_polygons
 
 

@@ -1,26 +1,19 @@
-"""Online filtering of the pedestrian slots of :class:`~navsds.models.scene.SceneModel`, step by step.
+"""Assumed-density filtering (ADF) of the scene model's episode program, online, step by step.
 
-At every step:
-
-1. predict: each slot's Gaussian ``Q(s_m | I_m = 1)`` goes through the slots' dynamics
-   (``dynamics.predict``); ``P(I_m)`` carries over (existence is constant); at t = 0 the prior is
-   the polygon prior instead (:meth:`~navsds.models.association.PedestrianSlots.initial_prior`);
-2. update: the step's CAVI (:mod:`navsds.inference.guides.slots`) from the paper's start (the
-   components that stayed hidden between the previous step's polygons and this one's), iterated
-   until the ELBO settles (``tol``) or ``max_iters`` sweeps;
-3. the posterior ``Q(s_m | I_m = 1)``, a Gaussian mixture, is moment-matched to one Gaussian, which
-   the next step predicts from (assumed-density filtering).
-
-Everything is one jitted function of arrays, vmapped over slots and observations inside (no Python
-loop over either); :meth:`SlotFilter.run` scans a whole scene with ``lax.scan``, :meth:`SlotFilter.step`
-is the same update for a live 10 Hz loop. The per-step ELBO is a lower bound on
-``log p(o_t | o_{<t})`` under the ADF prior (ego and object terms included).
+The inference algorithm for :meth:`~navsds.models.scene.SceneModel.episode`: at every step the slots'
+belief is predicted by their dynamics (the visibility regions' prior at t = 0), updated by the step's
+CAVI (:mod:`navsds.inference.guides.slots`) and moment-matched back to one Gaussian per slot, which
+the next step predicts from. The sum of the steps' ELBOs estimates the episode's log evidence: it is
+exact where each step's posterior is what one Gaussian can hold (tested against the program's exact
+evidence on tiny cases, and where it is not, the gap pinned). One jitted function of arrays:
+:meth:`SlotFilter.run` scans a scene with ``lax.scan``, :meth:`SlotFilter.step` is the live 10 Hz loop.
+``docs/models/occlusion.rst``, "Inference over the slots".
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -28,7 +21,6 @@ import jax.numpy as jnp
 from navsds.inference.guides.slots import SlotsQState, initial_state, solve, step_terms
 from navsds.models.association import SlotPrior
 from navsds.models.scene import SceneInputs, SceneModel, StepInputs
-from navsds.models.visibility import Polygons
 from navsds.numerics.constants import is_possible
 
 
@@ -38,12 +30,12 @@ class SlotBelief(NamedTuple):
     Attributes:
         prior: the posterior of the last step (its ``logit_exists``, Gaussian ``mean`` / ``cov`` given
             I = 1), i.e. the next step's prior before prediction.
-        polygons: the last step's occlusion polygons [N] (for the next step's initialisation).
-        initial: the t = 0 polygon prior (used instead of the prediction at the first step).
+        field: the last step's visibility field (for the next step's initialisation).
+        initial: the t = 0 prior of the visibility regions (used instead of the prediction at the first step).
     """
 
     prior: SlotPrior
-    polygons: Polygons
+    field: Any
     initial: SlotPrior
 
 
@@ -55,7 +47,8 @@ class SlotFilterOutput(NamedTuple):
         p_exists: [T, M] Q(I_m = 1) after step t.
         mean: [T, M, 2] E_Q[H s_m | I_m = 1] (metres).
         cov: [T, M, 2, 2] Cov_Q[H s_m | I_m = 1].
-        elbo: [T] the step's ELBO (lower bound on log p(o_t | o_{<t}), ADF prior).
+        elbo: [T] the step's ELBO (lower bound on log p(o_t | o_{<t}) under the ADF prior; summed,
+            the filter's estimate of the episode's log evidence).
         assoc: [T, L, M] Q(c_l = m).
         iterations: [T] CAVI sweeps run.
         state_mean: [T, M, D], state_cov: [T, M, D, D] the full state (velocity too, for D = 4).
@@ -75,7 +68,7 @@ class SlotFilterOutput(NamedTuple):
 
 @dataclass(frozen=True)
 class SlotFilter:
-    """Online CAVI filtering of ``model``'s pedestrian slots (module docstring).
+    """ADF of ``model``'s episode, with the step's CAVI as the update (module docstring).
 
     Attributes:
         model: the scene model.
@@ -92,10 +85,9 @@ class SlotFilter:
         self.model.check_inputs(inputs)
 
     def init(self, first: StepInputs) -> SlotBelief:
-        """The belief before step 0: the polygon prior of ``first`` (step 0's inputs)."""
-        polygons = self.model.polygons(first)
-        prior = self.model.pedestrians.initial_prior(polygons)
-        return SlotBelief(prior, polygons, prior)
+        """The belief before step 0: the prior of the visibility regions of ``first`` (step 0's inputs)."""
+        prior = self.model.initial_prior(first)
+        return SlotBelief(prior, self.model.visibility_field(first), prior)
 
     def predict(self, belief: SlotBelief) -> SlotPrior:
         """The next step's prior: the dynamics applied to the last posterior."""
@@ -103,10 +95,11 @@ class SlotFilter:
         return SlotPrior(belief.prior.logit_exists, mean, 0.5 * (cov + jnp.swapaxes(cov, -1, -2)))
 
     def update(
-        self, prior: SlotPrior, inputs: StepInputs, prev_polygons: Polygons
-    ) -> tuple[SlotPrior, Polygons, SlotFilterOutput, SlotsQState]:
-        """CAVI at one step from ``prior``: (posterior as a prior, this step's polygons, output, state)."""
-        terms = step_terms(self.model, inputs, prior, prev_polygons)
+        self, prior: SlotPrior, inputs: StepInputs, prev_field: Any
+    ) -> tuple[SlotPrior, Any, SlotFilterOutput, SlotsQState]:
+        """CAVI at one step from ``prior``: (posterior as a prior, this step's visibility field, output,
+        state)."""
+        terms = step_terms(self.model, inputs, prior, prev_field)
         sol = solve(terms, initial_state(terms), self.max_iters, self.tol)
         mean, cov = sol.posterior.mean, 0.5 * (sol.posterior.cov + jnp.swapaxes(sol.posterior.cov, -1, -2))
         out = SlotFilterOutput(
@@ -120,16 +113,16 @@ class SlotFilter:
             cov,
             is_possible(prior.logit_exists),
         )
-        return SlotPrior(sol.state.logit_exists, mean, cov), terms.polygons, out, sol.state
+        return SlotPrior(sol.state.logit_exists, mean, cov), terms.field, out, sol.state
 
     def step(
         self, belief: SlotBelief, inputs: StepInputs, first: bool | jax.Array = False
     ) -> tuple[SlotBelief, SlotFilterOutput]:
-        """One online step: predict (the polygon prior instead when ``first``), then update."""
+        """One online step: predict (the regions' prior instead when ``first``), then update."""
         predicted = self.predict(belief)
         prior = jax.tree_util.tree_map(lambda a, b: jnp.where(first, a, b), belief.initial, predicted)
-        posterior_, polygons, out, _ = self.update(prior, inputs, belief.polygons)
-        return SlotBelief(posterior_, polygons, belief.initial), out
+        posterior_, field, out, _ = self.update(prior, inputs, belief.field)
+        return SlotBelief(posterior_, field, belief.initial), out
 
     def run(self, inputs: SceneInputs) -> SlotFilterOutput:
         """Filter every step of ``inputs`` (one ``lax.scan``; jit it for repeated use)."""
@@ -144,3 +137,9 @@ class SlotFilter:
 
         _, outs = jax.lax.scan(body, belief, (jnp.arange(t_count), steps))
         return outs
+
+    def log_evidence(self, inputs: SceneInputs) -> jax.Array:
+        """The filter's estimate of the episode's log evidence ``log p(o_{0:T-1})`` (a scalar): the sum of
+        the steps' ELBOs (ego and object terms included), as :meth:`~navsds.models.scene.SceneModel.episode`
+        scores the same observations."""
+        return jnp.sum(self.run(inputs).elbo)

@@ -1,72 +1,12 @@
 """Possibly hidden pedestrians as PDA slots: existence I_m, state s_m, association c_l, padded observations.
 
-One time step of the pedestrian part of the scene model (:class:`~navsds.models.scene.SceneModel`
-adds the ego and the observed objects, and chains steps through the slots' dynamics).
-
-Latents (M pedestrian slots, L observation slots)
---------------------------------------------------
-- existence ``I_m ~ Bernoulli(pi_m)``; ``pi_m`` is the slot's prior (``prior_exists`` at t = 0, the
-  filtered ``P(I_m = 1)`` afterwards: I is constant over an episode);
-- state ``s_m`` in R^D (position = its first two coordinates, ``H s``), with the prior of the step a
-  *Gaussian sum* of the step's predicted Gaussian ``N(mu_m, Sigma_m)``: a component ``z_m ~ Cat(w)``
-  over ``K = n^2`` tensor Gauss-Hermite nodes ``x_mk`` spread by ``spread`` = a in (0, 1] along the
-  position marginal, ``s_m | z_m = k ~ N(x_mk, R_m)`` with
-  ``R_m = Sigma - a^2 Sigma H^T (H Sigma H^T)^-1 H Sigma``, so the mixture keeps the mean and covariance
-  of ``N(mu_m, Sigma_m)``. ``a = 1`` makes the positions point masses on the nodes (a quadrature of
-  the Gaussian), the representation under which every quantity is exactly enumerable. Nodes inside
-  an observed vehicle box get weight 0 (a pedestrian is never inside a car);
-- association ``c_l ~ Uniform{1..M}``, one per observation slot, independent (the PDA relaxation:
-  two slots may name the same pedestrian; nothing forces a one-to-one matching).
-
-Observation model (the paper's product of mixtures)
----------------------------------------------------
-With ``d_m = I_m v(H s_m)`` (a slot is *detectable* iff it exists and its position is visible;
-``v(p) = 1 - hidden(ego, boxes, p)`` from the polygon visibility model), the L slots' flags
-``f_l = o^I_l`` and positions ``y_l = o^ped_l`` have the likelihood
-
-    p(o_{1:L} | I, s) = prod_l sum_m (1/M) g(o_l | I_m, s_m),
-
-    g(o_l | I_m, s_m) = f_l     [ d_m p_d N(y_l; H s_m, sigma^2 I) + (1 - d_m) p_fa kappa(y_l) ]
-                      + (1-f_l) [ d_m (1 - p_d) + (1 - d_m)(1 - p_fa) ] N(y_l; padding, sigma^2 I),
-
-- ``p_d`` (``p_detect``): a detectable pedestrian's slot is flagged; ``p_fa`` (``p_false``): a slot
-  whose pedestrian is not detectable is flagged anyway (a false alarm), its position then drawn from
-  the clutter density ``kappa(y) = N(y; ego, clutter_std^2 I)`` (broad, independent of s);
-- ``N(y; H s, sigma^2)`` with ``sigma = obs_std`` is the narrow Gaussian that stands in for the
-  Dirac delta of an exact position report; an unflagged slot carries the padding value, blurred the
-  same way, whoever its pedestrian is;
-- negative evidence: an *unflagged* slot l whose pedestrian c_l = m is detectable has probability
-  ``1 - p_d`` against ``1 - p_fa`` for an undetectable one, so each unflagged slot contributes
-  ``sum_m (1/M)[d_m (1 - p_d) + (1 - d_m)(1 - p_fa)]``. Given ``I_m = 1`` and a visible ``s_m`` and no
-  flagged slot near ``s_m``, the evidence for ``I_m = 1`` falls by a factor of about
-  ``(1 - (p_d - p_fa)/M)^{L - K}`` per step (K flagged slots): about ``e^{-1}`` per step for
-  ``L = M``. That is the "should have seen it" term: it makes ``P(I_m)`` fall, step after step,
-  once the region is revealed and stays empty; and through ``v(H s_m)`` it moves the slot's belief
-  into what stays hidden. Its strength is fixed by L / M and p_d together (a property of the
-  product of mixtures, not a tuning knob).
-
-Putting the pieces together, one step's joint density is
-
-    p(I, z, s, c, o) = prod_m p(I_m) w_{m z_m} N(s_m; x_{m z_m}, R_m)  prod_l (1/M) g(o_l | I_{c_l}, s_{c_l}),
-
-and summing c out gives the product of mixtures above. With one pedestrian slot (M = 1) c is
-certain and the model emits no association site.
-
-The pure functions here (:func:`gaussian_sum` on :func:`~navsds.numerics.quadrature.gauss_hermite`,
-:func:`polygon_slot_gaussians`, :func:`points_in_boxes`, :func:`box_halfplanes` / :func:`pad_halfplanes` —
-the boxes in the half-plane form of :func:`~navsds.models.visibility.polygon_halfplanes`, tested by
-:func:`~navsds.models.visibility.points_inside_halfplanes` — :meth:`PDA.slot_log_likelihood`) are shared by the
-NumPyro model, the CAVI guide (:mod:`navsds.inference.guides.slots`) and the filter
-(:mod:`navsds.inference.slot_filter`). The NumPyro model emits the exact model above; the CAVI
-guide's two approximations of the visibility indicator are stated there.
-
-Left out: slots are born only from the step-0 regions (a pedestrian behind a car the ego first sees
-later has no slot, and its reports are explained as false alarms); clutter has no memory (a report
-repeated at one place is i.i.d. clutter to the model).
-
-Dynamics are a swappable part (the :class:`Dynamics` protocol): :class:`ConstantPosition` (the
-paper's ``s_t = s_{t-1} + noise``) and :class:`ConstantVelocity`; a fitted rSLDS plugs in by
-offering the same three members.
+One step of the pedestrian part of the scene model (:class:`~navsds.models.scene.SceneModel` adds the
+ego and the observed objects and chains the steps into an episode): the slots' Gaussian-sum prior, the
+visibility of each slot through the :class:`~navsds.models.visibility.Visibility` protocol, and the
+paper's product of mixtures over the observation slots (:class:`PDA`). The slot dynamics are a part
+of their own (:class:`Dynamics`). The pure functions here are shared by the NumPyro model, the CAVI
+guide (:mod:`navsds.inference.guides.slots`) and the filter (:mod:`navsds.inference.slot_filter`).
+The equations, the sites and what is left out: ``docs/models/occlusion.rst``.
 """
 
 from __future__ import annotations
@@ -81,7 +21,8 @@ import numpy as np
 import numpyro
 import numpyro.distributions as dist
 
-from navsds.models.visibility import OcclusionPolygons, Polygons, points_hidden
+from navsds.models.submodel import submodel_scope
+from navsds.models.visibility import OcclusionPolygons, Polygons, Visibility, points_inside_halfplanes
 from navsds.numerics.constants import IMPOSSIBLE
 from navsds.numerics.quadrature import gauss_hermite
 from navsds.numerics.small_linalg import chol2
@@ -292,18 +233,15 @@ def gaussian_sum(
 
 
 def points_in_boxes(boxes: jax.Array, valid: jax.Array, points: jax.Array) -> jax.Array:
-    """[P] bool: point [P, 2] strictly inside some valid box [N, 5] (cx, cy, heading, length, width)."""
-    d = points[:, None, :] - boxes[None, :, :2]  # [P, N, 2]
-    c, s = jnp.cos(boxes[:, 2]), jnp.sin(boxes[:, 2])
-    along = c * d[..., 0] + s * d[..., 1]
-    across = -s * d[..., 0] + c * d[..., 1]
-    inside = (jnp.abs(along) < 0.5 * boxes[:, 3]) & (jnp.abs(across) < 0.5 * boxes[:, 4])
-    return jnp.any(inside & valid[None], axis=1)
+    """[P] bool: point [P, 2] strictly inside some valid box [N, 5] (cx, cy, heading, length, width),
+    by the boxes' half-planes (:func:`box_halfplanes`)."""
+    return jnp.any(points_inside_halfplanes(points, box_halfplanes(boxes, valid)), axis=0)
 
 
 def box_halfplanes(boxes: jax.Array, valid: jax.Array) -> jax.Array:
     """[N, 4, 3] half-planes of oriented boxes [N, 5]: p strictly inside box n iff all four
-    ``a p_x + b p_y + c > 0`` (the test of :func:`points_in_boxes`); an invalid box contains nothing."""
+    ``a p_x + b p_y + c > 0`` (:func:`~navsds.models.visibility.points_inside_halfplanes`); an invalid
+    box contains nothing."""
     c, s = jnp.cos(boxes[:, 2]), jnp.sin(boxes[:, 2])
     cx, cy, hl, hw = boxes[:, 0], boxes[:, 1], 0.5 * boxes[:, 3], 0.5 * boxes[:, 4]
     along0 = c * cx + s * cy  # along(p) = c px + s py - along0, across(p) = -s px + c py - across0
@@ -312,13 +250,6 @@ def box_halfplanes(boxes: jax.Array, valid: jax.Array) -> jax.Array:
     planes = jnp.stack([jnp.stack(r, -1) for r in rows], 1)  # [N, 4, 3]
     never = jnp.array([0.0, 0.0, -1.0], planes.dtype)
     return jnp.where(valid[:, None, None], planes, never)
-
-
-def pad_halfplanes(planes: jax.Array, edges: int) -> jax.Array:
-    """``planes`` [K, E, 3] with always-true half-planes (0, 0, 1) appended up to ``edges`` edges."""
-    k, e = planes.shape[:2]
-    fill = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0], planes.dtype), (k, edges - e, 3))
-    return jnp.concatenate([planes, fill], 1)
 
 
 class SlotComponents(NamedTuple):
@@ -409,17 +340,15 @@ class PDA:
         obs: jax.Array | None,
         num_obs_slots: int,
     ) -> None:
-        """Emit ``{name}/assoc`` (enumerated; absent when M = 1), ``{name}/flag`` and ``{name}/obs`` in the plate
-        ``{name}/slots`` of L observation slots (dim -1). Per pedestrian slot m: ``exists[m]``,
-        ``positions[m]`` [..., 2] and ``visible[m]`` (broadcastable, enumerated dims on the left).
-        ``flag`` / ``obs`` None: sampled."""
+        """Emit ``{name}/assoc`` (enumerated; absent when M = 1), ``{name}/flag`` and ``{name}/obs`` in
+        the plate ``observation_slots`` of L observation slots (dim -1). Per pedestrian slot m:
+        ``exists[m]``, ``positions[m]`` [..., 2] and ``visible[m]`` bool (broadcastable, enumerated dims
+        on the left). ``flag`` / ``obs`` None: sampled."""
         m = len(exists)
-        with numpyro.plate(f"{self.name}/slots", num_obs_slots, dim=-1):
+        with submodel_scope(self.name), numpyro.plate("observation_slots", num_obs_slots, dim=-1):
             if m > 1:
                 c = numpyro.sample(
-                    f"{self.name}/assoc",
-                    dist.Categorical(logits=jnp.zeros(m, ego.dtype)),
-                    infer={"enumerate": "parallel"},
+                    "assoc", dist.Categorical(logits=jnp.zeros(m, ego.dtype)), infer={"enumerate": "parallel"}
                 )
             else:  # one pedestrian slot: c_l = 0 surely (numpyro cannot enumerate a one-value site)
                 c = jnp.zeros((), jnp.int32)
@@ -427,14 +356,12 @@ class PDA:
             where = sum(jnp.where((c == j)[..., None], positions[j], 0.0) for j in range(m))
             prob = jnp.where(detect, self.p_detect, self.p_false)
             f = numpyro.sample(
-                f"{self.name}/flag",
-                dist.Bernoulli(probs=prob),
-                obs=None if flag is None else jnp.asarray(flag, ego.dtype),
+                "flag", dist.Bernoulli(probs=prob), obs=None if flag is None else jnp.asarray(flag, ego.dtype)
             )
             on = (jnp.asarray(f) == 1)[..., None]
             loc = jnp.where(on, jnp.where(detect[..., None], where, ego), self.padding)
             scale = jnp.where(on, jnp.where(detect[..., None], self.obs_std, self.clutter_std), self.obs_std)
-            numpyro.sample(f"{self.name}/obs", dist.Normal(loc, scale).to_event(1), obs=obs)
+            numpyro.sample("obs", dist.Normal(loc, scale).to_event(1), obs=obs)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -443,25 +370,26 @@ class PDA:
 
 @dataclass(frozen=True)
 class PedestrianSlots:
-    """M slots for possibly hidden pedestrians with their observations (module docstring).
+    """M slots for possibly hidden pedestrians with their observations (``docs/models/occlusion.rst``).
 
     Attributes:
         dynamics: slot dynamics (:class:`Dynamics`), e.g. :class:`ConstantPosition`.
-        visibility: the polygon visibility model (reach of the shadows).
+        visibility: what the ego cannot see (:class:`~navsds.models.visibility.Visibility`); its
+            regions place the slots at t = 0.
         association: the :class:`PDA` observation model.
-        slots_per_region: slots per occlusion polygon at t = 0 (M = regions x this).
+        slots_per_region: slots per visibility region at t = 0 (M = regions x this).
         prior_exists: P(I_m = 1) at t = 0.
         points_per_axis: n, Gauss-Hermite nodes per axis of the Gaussian sum (K = n^2).
         spread: a in (0, 1], how far the components' nodes spread (1: point masses).
         visibility_points: n', Gauss-Hermite points per axis over each component for its visible
             fraction in the CAVI (1: the visibility at the node only, A2).
-        min_var: m^2 added to each polygon piece's covariance.
+        min_var: m^2 added to each region piece's covariance.
         exclude_boxes: weight 0 for components centred inside an observed vehicle box.
-        name: site-name prefix.
+        name: the scope of the sites.
     """
 
     dynamics: Dynamics = field(default_factory=ConstantPosition)
-    visibility: OcclusionPolygons = field(default_factory=OcclusionPolygons)
+    visibility: Visibility = field(default_factory=OcclusionPolygons)
     association: PDA = field(default_factory=PDA)
     slots_per_region: int = 2
     prior_exists: float = 0.5
@@ -490,9 +418,9 @@ class PedestrianSlots:
     def num_components(self) -> int:
         return self.points_per_axis**2
 
-    def initial_prior(self, polygons: Polygons) -> SlotPrior:
-        """The t = 0 prior from the step-0 occlusion polygons [K] (M = K * slots_per_region slots)."""
-        mean, cov, valid = polygon_slot_gaussians(polygons, self.slots_per_region, min_var=self.min_var)
+    def initial_prior(self, regions: Polygons) -> SlotPrior:
+        """The t = 0 prior from the step-0 visibility regions [K] (M = K * slots_per_region slots)."""
+        mean, cov, valid = polygon_slot_gaussians(regions, self.slots_per_region, min_var=self.min_var)
         state_mean, state_cov = self.dynamics.initial(mean, cov)
         logit = float(np.log(self.prior_exists) - np.log1p(-self.prior_exists))
         logit = jnp.where(valid, logit, IMPOSSIBLE).astype(mean.dtype)
@@ -524,38 +452,79 @@ class PedestrianSlots:
         norm = jax.nn.logsumexp(cut, axis=1, keepdims=True)
         return jnp.where(jnp.all(inside, axis=1, keepdims=True), log_w, cut - norm)
 
+    # --- the sites, each under this sub-model's scope ------------------------------------------------
+
+    def existence(self, logit_exists: jax.Array) -> list[jax.Array]:
+        """Emit ``exists_m`` ~ Bernoulli(logits ``logit_exists`` [M]), enumerated; returns them."""
+        return [self._exists(j, logit_exists) for j in range(logit_exists.shape[0])]
+
+    def component_states(self, comps: SlotComponents, full_state: bool = False) -> list[jax.Array]:
+        """Emit each slot's draw from its Gaussian sum: ``component_m`` (enumerated) and, for spread < 1,
+        ``state_m`` ~ N(x_mk, R_m); returns the states [..., 2] (positions), or with ``full_state``
+        [..., D] (the episode's first step: the dynamics need the whole state).
+
+        At spread = 1 the position is a point mass on the node; the rest of a state with D > 2 is then
+        ``motion_m`` ~ N(x_mk, R_m) on those dims (the component's position and cross covariances vanish)."""
+        return [self._component_state(j, comps, full_state) for j in range(comps.nodes.shape[0])]
+
+    def _exists(self, j: int, logit_exists: jax.Array) -> jax.Array:
+        return numpyro.sample(
+            f"exists_{j}", dist.Bernoulli(logits=logit_exists[j]), infer={"enumerate": "parallel"}
+        )
+
+    def _component_state(self, j: int, comps: SlotComponents, full_state: bool) -> jax.Array:
+        d = comps.nodes.shape[-1] if full_state else 2
+        z = numpyro.sample(f"component_{j}", dist.Categorical(logits=comps.log_w[j]), infer={"enumerate": "parallel"})
+        node = comps.nodes[j, :, :d][z]
+        if self.spread < 1.0:
+            cov = comps.comp_cov[j, :d, :d]
+            return numpyro.sample(f"state_{j}", dist.MultivariateNormal(node, covariance_matrix=cov))
+        if d > 2:
+            rest = dist.MultivariateNormal(node[..., 2:], covariance_matrix=comps.comp_cov[j, 2:, 2:])
+            return jnp.concatenate([node[..., :2], numpyro.sample(f"motion_{j}", rest)], -1)
+        return node
+
+    def observe(
+        self,
+        exists: Sequence[jax.Array],
+        positions: Sequence[jax.Array],
+        field: object,
+        ego: jax.Array,
+        flag: jax.Array | None,
+        obs: jax.Array | None,
+    ) -> None:
+        """The step's observations given each slot's existence and position [..., 2]: the visibility
+        of every position in the step's ``field``, then the PDA sites. A visibility that answers a
+        probability (not an indicator) makes each slot's detectability a Bernoulli site
+        ``visible_m``, enumerated."""
+        visible = []
+        for j, pos in enumerate(positions):
+            p = self.visibility.detection_probability(field, pos.reshape(-1, 2)).reshape(pos.shape[:-1])
+            if p.dtype != jnp.bool_:
+                v = numpyro.sample(f"visible_{j}", dist.Bernoulli(probs=p), infer={"enumerate": "parallel"})
+                p = jnp.asarray(v, bool)
+            visible.append(p)
+        self.association(exists, positions, visible, ego, flag, obs, self.association.obs_slots(len(positions)))
+
     def __call__(
         self,
         prior: SlotPrior,
-        polygons: Polygons,
+        field: object,
         ego: jax.Array,
         boxes: jax.Array,
         box_valid: jax.Array,
         flag: jax.Array | None,
         obs: jax.Array | None,
     ) -> None:
-        """Emit one step: per slot m ``{name}/exists_m``, ``{name}/component_m`` (both enumerated) and,
-        for spread < 1, the position ``{name}/state_m`` ~ N(H x_mk, H R_m H^T); then the PDA sites.
-        Per-slot sites, not a plate: every observation slot depends on every pedestrian slot through
-        c_l, so the slots are not conditionally independent and enumeration must see them apart."""
+        """Emit one step under the scope ``name``: per slot ``exists_m``, ``component_m`` (both
+        enumerated) and, for spread < 1, the position ``state_m`` ~ N(H x_mk, H R_m H^T); then the
+        observations (:meth:`observe`). ``field``: the step's visibility field. Per-slot sites, not a
+        plate: every observation slot depends on every pedestrian slot through c_l, so the slots are
+        not conditionally independent and enumeration must see them apart."""
         comps = self.components(prior, boxes, box_valid)
-        m = comps.nodes.shape[0]
-        exists, positions, visible = [], [], []
-        for j in range(m):
-            i = numpyro.sample(
-                f"{self.name}/exists_{j}", dist.Bernoulli(logits=prior.logit_exists[j]), infer={"enumerate": "parallel"}
-            )
-            z = numpyro.sample(
-                f"{self.name}/component_{j}", dist.Categorical(logits=comps.log_w[j]), infer={"enumerate": "parallel"}
-            )
-            loc = comps.nodes[j, :, :2][z]
-            if self.spread < 1.0:
-                cov = comps.comp_cov[j, :2, :2]
-                pos = numpyro.sample(f"{self.name}/state_{j}", dist.MultivariateNormal(loc, covariance_matrix=cov))
-            else:
-                pos = loc
-            hid = points_hidden(polygons, pos.reshape(-1, 2)).reshape(pos.shape[:-1])
-            exists.append(i)
-            positions.append(pos)
-            visible.append(~hid)
-        self.association(exists, positions, visible, ego, flag, obs, self.association.obs_slots(m))
+        with submodel_scope(self.name):
+            exists, positions = [], []
+            for j in range(comps.nodes.shape[0]):  # slot by slot, each slot's sites together
+                exists.append(self._exists(j, prior.logit_exists))
+                positions.append(self._component_state(j, comps, full_state=False))
+            self.observe(exists, positions, field, ego, flag, obs)

@@ -8,7 +8,9 @@ Generative model over ``T`` steps, one possibly hidden pedestrian:
   be) or over the whole grid, then a Gaussian random walk of ``walk_std`` metres per step, truncated
   to the grid (enumerated, Markov);
 - ego position ``e_t ~ N(e_{t-1} + u_t dt, ego_std^2)`` from its own actions ``u_t`` (velocities);
-- visibility ``v_t(s) = not hidden(e_t, occluders_t, s)`` from a visibility sub-model;
+- visibility ``v_t(s)``: the detection probability of a visibility sub-model
+  (:class:`~navsds.models.visibility.Visibility`; ``not hidden(e_t, occluders_t, s)`` for a geometric
+  rule, a Bernoulli site ``visible_t`` for one that answers a probability);
 - observation flag ``o^I_t ~ Bernoulli(p_detect)`` when ``I = 1`` and ``v_t(s_t)``, else
   ``Bernoulli(p_false)`` (the paper's ``o^I = I v`` with the two error rates as parameters, so that a
   log-space belief never meets log 0);
@@ -37,7 +39,8 @@ from numpyro.contrib.funsor import markov
 
 from navsds.datasets.types import Scene
 from navsds.models.sensor import Sensor, sensor_inputs
-from navsds.models.visibility import BoxOccluders, OcclusionPolygons
+from navsds.models.submodel import submodel_scope
+from navsds.models.visibility import OcclusionPolygons, Visibility
 from navsds.numerics.constants import IMPOSSIBLE
 
 
@@ -96,7 +99,8 @@ class PedestrianInputs(NamedTuple):
     Attributes:
         ego_init: [2] ego position before the first step (metres).
         ego_actions: [T, 2] ego velocity commands (m/s).
-        occluders: the visibility model's occluders with a leading [T] (e.g. BoxOccluders [T, K, 5]).
+        occluders: the visibility's occluders with a leading [T] (``Visibility.occluders`` of the boxes,
+            e.g. BoxOccluders [T, K, 5]).
         ego: [T, 2] observed ego positions.
         flag: [T] observed o^I (0 or 1).
         obs: [T, 2] observed o^ped (metres; padding where the flag is 0).
@@ -124,7 +128,7 @@ class SinglePedestrian:
 
     Attributes:
         grid: candidate positions of the pedestrian.
-        visibility: visibility sub-model (``hidden(ego [2], occluders, points [P, 2]) -> [P]``).
+        visibility: what the ego cannot see (:class:`~navsds.models.visibility.Visibility`).
         prior_exists: P(I = 1).
         walk_std: metres per step of the random walk (0.1 m at 10 Hz: about 1 m/s of drift).
         obs_std: metres, width of the Gaussian standing in for the Dirac delta of o^ped.
@@ -138,7 +142,7 @@ class SinglePedestrian:
     """
 
     grid: PositionGrid
-    visibility: Any = field(default_factory=OcclusionPolygons)
+    visibility: Visibility = field(default_factory=OcclusionPolygons)
     prior_exists: float = 0.5
     walk_std: float = 0.1
     obs_std: float = 0.05
@@ -171,24 +175,36 @@ class SinglePedestrian:
         return (kx[:, None, :, None] + ky[None, :, None, :]).reshape(nx * ny, nx * ny)
 
     def visible_cells(self, ego: jax.Array, occluders: Any) -> jax.Array:
-        """[T, G] bool: each cell visible from ``ego`` [T, 2] given ``occluders`` (leading [T])."""
+        """[T, G] each cell's detection probability from ``ego`` [T, 2] given ``occluders`` (leading [T]):
+        bool for a geometric visibility (visible or not), float in [0, 1] for a probabilistic one."""
         points = jnp.asarray(self.grid.points, ego.dtype)
-        return ~jax.vmap(lambda e, o: self.visibility.hidden(e, o, points))(ego, occluders)
+        vis = self.visibility
+        return jax.vmap(lambda e, o: vis.detection_probability(vis.field(e, o), points))(ego, occluders)
 
     def log_initial(self, visible0: jax.Array) -> jax.Array:
-        """[G] log p(s_0) from the step-0 visibility ``visible0`` [G] (uniform over hidden cells, or
-        over all cells when nothing is hidden or ``hidden_prior`` is off)."""
-        weight = jnp.where(~visible0, 1.0, 0.0) if self.hidden_prior else jnp.ones_like(visible0, float)
+        """[G] log p(s_0) from the step-0 visibility ``visible0`` [G] (uniform over hidden cells, each
+        weighted by its chance of going undetected for a probabilistic visibility, or over all cells when
+        nothing is hidden or ``hidden_prior`` is off)."""
+        hidden = jnp.where(~visible0, 1.0, 0.0) if visible0.dtype == jnp.bool_ else 1.0 - visible0
+        weight = hidden if self.hidden_prior else jnp.ones_like(visible0, float)
         weight = jnp.where(jnp.sum(weight) > 0, weight, 1.0)
         # Impossible cells get a huge finite negative log mass, not -inf: Categorical(logits=...)
         # rejects -inf under validation and -inf - -inf would turn a normaliser into NaN.
         return jnp.where(weight > 0, jnp.log(weight) - jnp.log(jnp.sum(weight)), IMPOSSIBLE)
 
+    def flag_probability(self, visible: jax.Array) -> jax.Array:
+        """[...] P(o^I = 1 | I = 1, s) for the detection probability ``visible`` [...] (bool or float):
+        ``p_detect`` where detected, ``p_false`` where not, the visibility summed out for a probability."""
+        if visible.dtype == jnp.bool_:
+            return jnp.where(visible, self.p_detect, self.p_false)
+        return self.p_false + visible * (self.p_detect - self.p_false)
+
     def cell_log_likelihoods(self, visible: jax.Array, flag: jax.Array, obs: jax.Array) -> jax.Array:
-        """[T, 2, G] log p(o^I_t, o^ped_t | I, s_t = cell) for ``visible`` [T, G], ``flag`` [T], ``obs`` [T, 2]."""
+        """[T, 2, G] log p(o^I_t, o^ped_t | I, s_t = cell) for ``visible`` [T, G] (:meth:`visible_cells`),
+        ``flag`` [T], ``obs`` [T, 2]."""
         points = jnp.asarray(self.grid.points, obs.dtype)
         on = jnp.asarray(flag, bool)[:, None, None]  # [T, 1, 1]
-        p1 = jnp.where(visible, self.p_detect, self.p_false)  # [T, G] for I = 1
+        p1 = self.flag_probability(visible)  # [T, G] for I = 1
         p = jnp.stack([jnp.full_like(p1, self.p_false), p1], axis=1)  # [T, 2, G]
         log_flag = jnp.where(on, jnp.log(p), jnp.log1p(-p))
         mean = jnp.where(on[..., None], points[None, None], self.padding)  # [T, 1|2, G, 2]
@@ -198,48 +214,53 @@ class SinglePedestrian:
     # --- the NumPyro model ------------------------------------------------------------------------------
 
     def __call__(self, inputs: PedestrianInputs, observed: bool = True, exists: jax.Array | None = None):
-        """Emit the sites ``{name}/exists`` and per step t ``{name}/ego_t``, ``cell_t``, ``flag_t``, ``obs_t``;
-        with ``observed=False`` the ego, flag and observation are sampled instead of conditioned.
-        ``exists`` (0 or 1) conditions the existence instead of enumerating it."""
+        """Emit under the scope ``name`` the site ``exists`` and per step t ``ego_t``, ``cell_t``
+        (and ``visible_t`` for a probabilistic visibility), ``flag_t``, ``obs_t``; with ``observed=False``
+        the ego, flag and observation are sampled instead of conditioned. ``exists`` (0 or 1) conditions
+        the existence instead of enumerating it."""
         points = jnp.asarray(self.grid.points, inputs.ego_actions.dtype)
         log_k = self.log_transition_matrix()
         num_steps = inputs.ego_actions.shape[0]
-        name = self.name
-        if exists is None:
-            exists = numpyro.sample(f"{name}/exists", dist.Bernoulli(self.prior_exists),
-                                    infer={"enumerate": "parallel"})
-        else:
-            exists = numpyro.sample(f"{name}/exists", dist.Bernoulli(self.prior_exists), obs=jnp.asarray(exists))
+        vis = self.visibility
+        with submodel_scope(self.name):
+            if exists is None:
+                exists = numpyro.sample("exists", dist.Bernoulli(self.prior_exists), infer={"enumerate": "parallel"})
+            else:
+                exists = numpyro.sample("exists", dist.Bernoulli(self.prior_exists), obs=jnp.asarray(exists))
 
-        ego_prev, cell_prev = inputs.ego_init, None
-        # Unrolled under `markov` (only the previous cell is kept in the enumeration): this model is
-        # the reference for exact enumeration and for sampling short episodes; the per-step hot path
-        # is the scanned filter of navsds.inference.filtering. numpyro's scan enumeration does not
-        # handle this model's first-step prior (its step-0 trace differs from the others).
-        for t in markov(range(num_steps)):
-            occ = jax.tree_util.tree_map(lambda x, t=t: x[t], inputs.occluders)
-            ego = numpyro.sample(f"{name}/ego_{t}",
-                                 dist.Normal(ego_prev + inputs.ego_actions[t] * self.dt, self.ego_std).to_event(1),
-                                 obs=inputs.ego[t] if observed else None)
-            visible = ~self.visibility.hidden(ego, occ, points)  # [G]
-            logits = self.log_initial(visible) if cell_prev is None else log_k[cell_prev]
-            cell = numpyro.sample(f"{name}/cell_{t}", dist.Categorical(logits=logits),
-                                  infer={"enumerate": "parallel"})
-            seen = (exists == 1) & visible[cell]
-            prob = jnp.where(seen, self.p_detect, self.p_false)
-            flag = numpyro.sample(f"{name}/flag_{t}", dist.Bernoulli(probs=prob),
-                                  obs=jnp.asarray(inputs.flag[t], points.dtype) if observed else None)
-            mean = jnp.where((flag == 1)[..., None], points[cell], self.padding)
-            numpyro.sample(f"{name}/obs_{t}", dist.Normal(mean, self.obs_std).to_event(1),
-                           obs=inputs.obs[t] if observed else None)
-            ego_prev, cell_prev = ego, cell
+            ego_prev, cell_prev = inputs.ego_init, None
+            # Unrolled under `markov` (only the previous cell is kept in the enumeration): this model is
+            # the reference for exact enumeration and for sampling short episodes; the per-step hot path
+            # is the scanned filter of navsds.inference.filtering. numpyro's scan enumeration does not
+            # handle this model's first-step prior (its step-0 trace differs from the others).
+            for t in markov(range(num_steps)):
+                occ = jax.tree_util.tree_map(lambda x, t=t: x[t], inputs.occluders)
+                ego = numpyro.sample(f"ego_{t}",
+                                     dist.Normal(ego_prev + inputs.ego_actions[t] * self.dt, self.ego_std).to_event(1),
+                                     obs=inputs.ego[t] if observed else None)
+                visible = vis.detection_probability(vis.field(ego, occ), points)  # [G]
+                logits = self.log_initial(visible) if cell_prev is None else log_k[cell_prev]
+                cell = numpyro.sample(f"cell_{t}", dist.Categorical(logits=logits), infer={"enumerate": "parallel"})
+                seen_here = visible[cell]
+                if seen_here.dtype != jnp.bool_:
+                    seen_here = numpyro.sample(f"visible_{t}", dist.Bernoulli(probs=seen_here),
+                                               infer={"enumerate": "parallel"}) == 1
+                seen = (exists == 1) & seen_here
+                prob = jnp.where(seen, self.p_detect, self.p_false)
+                flag = numpyro.sample(f"flag_{t}", dist.Bernoulli(probs=prob),
+                                      obs=jnp.asarray(inputs.flag[t], points.dtype) if observed else None)
+                mean = jnp.where((flag == 1)[..., None], points[cell], self.padding)
+                numpyro.sample(f"obs_{t}", dist.Normal(mean, self.obs_std).to_event(1),
+                               obs=inputs.obs[t] if observed else None)
+                ego_prev, cell_prev = ego, cell
 
 
 def inputs_from_scene(scene: Scene, agent: int, exists: bool = True, sensor: Sensor | None = None) -> PedestrianInputs:
     """The single-pedestrian observations of ``scene`` for pedestrian track ``agent``: the ego's track
     and actions (velocities that reproduce its positions exactly), every other vehicle box as an
-    occluder, and the flag / observation a :class:`Sensor` with one slot gives for that pedestrian
-    alone (never seen when ``exists`` is False: the pedestrian is removed from the scene).
+    occluder (of the sensor's visibility, which should be the model's), and the flag / observation a
+    :class:`Sensor` with one slot gives for that pedestrian alone (never seen when ``exists`` is False:
+    the pedestrian is removed from the scene).
 
     Raises:
         ValueError: no ego track, or ``agent`` is not a pedestrian of the scene.
@@ -257,6 +278,6 @@ def inputs_from_scene(scene: Scene, agent: int, exists: bool = True, sensor: Sen
     dt = scene.tracks.dt
     ego_init = ego[0] - jnp.asarray(scene.tracks.velocities[scene.tracks.ego_index, 0]) * dt
     actions = jnp.diff(jnp.concatenate([ego_init[None], ego]), axis=0) / dt
-    occluders = BoxOccluders(jnp.swapaxes(full.boxes, 0, 1), jnp.swapaxes(full.box_valid, 0, 1))
+    occluders = sensor.visibility.occluders(jnp.swapaxes(full.boxes, 0, 1), jnp.swapaxes(full.box_valid, 0, 1))
     return PedestrianInputs(ego_init, actions, occluders, ego, observation.ped_flag[:, 0].astype(ego.dtype),
                             observation.ped_obs[:, 0])

@@ -1,46 +1,33 @@
-"""The complete scene model, one time step at a time: ego, N observed objects, M possibly hidden
+"""The complete scene model (the paper's eq. 6): ego, N observed objects, M possibly hidden
 pedestrians (existence and state), L observation slots.
 
-Per step t (all sites prefixed by hand, no ``scope``: see the note on enumeration below):
-
-- ego ``e_t ~ N(e_{t-1} + u_t dt, ego_std^2 I)`` from its own actions ``u_t`` (``{name}/ego``);
-- the N closest observed objects (vehicle boxes ``[cx, cy, heading, length, width]``) as noisy
-  identity observations ``o^obj_n ~ N(x_n, object_std^2)``, masked where not observed
-  (``{name}/objects``). Their true boxes are taken to be the observed ones (the Dirac limit of the
-  narrow identity observation), so the site's density is a constant and the occlusion polygons are
-  built from the observed boxes. "Observed" is the tracker's view: :func:`scene_inputs` includes a
-  vehicle that is hidden now but was seen within ``coast_seconds``, at its coasted box
-  (:func:`coast_boxes`; ``SceneTruth.object_coasted`` marks those rows);
-- the pedestrian slots and their observations, :class:`~navsds.models.association.PedestrianSlots`
-  (its dynamics, visibility and association sub-models are arguments), given the step's prior
-  :class:`~navsds.models.association.SlotPrior`: the polygon prior at t = 0, the filtered belief
-  propagated by the dynamics afterwards (:mod:`navsds.inference.slot_filter`).
-
-Enumeration is per step (the existence, component and association sites carry
-``infer={"enumerate": "parallel"}``; use ``TraceEnum_ELBO(max_plate_nesting=1)``). There is no
-``scan`` over time: numpyro 0.22's TraceEnum_ELBO returns wrong values for enumerated sites inside
-``scan`` (and inside ``scope`` + ``scan``), while per-step models are exact.
-
-:func:`scene_inputs` turns a :class:`~navsds.datasets.types.Scene` into :class:`SceneInputs` with the
-:class:`~navsds.models.sensor.Sensor`: the observation slots carry the pedestrians the ego had *not*
-seen at step 0 (a pedestrian seen at step 0 is a tracked object, not evidence about hidden ones).
+:class:`SceneModel` composes sub-models, each a frozen dataclass whose sites nest under its name
+(:func:`~navsds.models.submodel.submodel_scope`): :class:`EgoMotion`, :class:`ObservedObjects` and the
+pedestrian slots (:class:`~navsds.models.association.PedestrianSlots`, with their dynamics,
+visibility and association). :meth:`SceneModel.episode` is the whole episode as one NumPyro program;
+:meth:`SceneModel.__call__` is one step given the step's slot prior, the model the slot filter and
+its CAVI guide solve (:mod:`navsds.inference.slot_filter`). Both build a step with the same code.
+:func:`scene_inputs` turns a :class:`~navsds.datasets.types.Scene` into :class:`SceneInputs` through
+the :class:`~navsds.models.sensor.Sensor`. Equations and sites: ``docs/models/occlusion.rst``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import numpyro
 import numpyro.distributions as dist
+from numpyro.contrib.funsor import markov
 
 from navsds.datasets.types import Scene
 from navsds.models.association import PedestrianSlots, SlotPrior
 from navsds.models.sensor import Sensor, sensor_inputs
-from navsds.models.visibility import OcclusionPolygons, Polygons, occlusion_polygons
+from navsds.models.submodel import submodel_scope
+from navsds.models.visibility import Visibility
 
 
 class StepInputs(NamedTuple):
@@ -119,34 +106,96 @@ class SceneTruth(NamedTuple):
 
 
 @dataclass(frozen=True)
+class EgoMotion:
+    """The ego's motion from its own actions: ``e_t ~ N(e_{t-1} + u_t dt, std^2 I)``.
+
+    Attributes:
+        std: metres, the motion noise per step.
+        dt: seconds per step.
+        name: the scope of its site ``position`` [2] (metres).
+    """
+
+    std: float = 0.05
+    dt: float = 0.1
+    name: str = "ego"
+
+    def __post_init__(self) -> None:
+        for key in ("std", "dt"):
+            if not getattr(self, key) > 0:
+                raise ValueError(f"EgoMotion.{key} must be positive, got {getattr(self, key)}")
+
+    def distribution(self, previous: jax.Array, action: jax.Array) -> dist.Distribution:
+        """The position [2] after ``previous`` [2] (metres) and the velocity command ``action`` [2] (m/s)."""
+        return dist.Normal(previous + action * self.dt, self.std).to_event(1)
+
+    def log_density(self, previous: jax.Array, action: jax.Array, ego: jax.Array) -> jax.Array:
+        """log p(ego | previous, action), a scalar."""
+        return self.distribution(previous, action).log_prob(ego)
+
+    def __call__(self, previous: jax.Array, action: jax.Array, ego: jax.Array | None = None) -> jax.Array:
+        """Emit ``{name}/position`` (observed as ``ego`` [2] when given); returns its value."""
+        with submodel_scope(self.name):
+            return numpyro.sample("position", self.distribution(previous, action), obs=ego)
+
+
+@dataclass(frozen=True)
+class ObservedObjects:
+    """The N tracked objects (vehicle boxes ``[cx, cy, heading, length, width]``) as noisy identity
+    observations ``o_n ~ N(x_n, std^2)``, masked where a row holds no box. Their true boxes are taken
+    to be the observed ones (the Dirac limit of the narrow identity observation), so the site's density
+    is a constant of the pedestrians and the visibility is built from the observed boxes.
+
+    Attributes:
+        std: metres (and radians), the width of the identity observation.
+        name: the scope of its site ``boxes`` [N, 5].
+    """
+
+    std: float = 0.05
+    name: str = "objects"
+
+    def __post_init__(self) -> None:
+        if not self.std > 0:
+            raise ValueError(f"ObservedObjects.std must be positive, got {self.std}")
+
+    def distribution(self, boxes: jax.Array, observed: jax.Array) -> dist.Distribution:
+        """The observations of the true ``boxes`` [N, 5], rows ``observed`` [N] only."""
+        return dist.Normal(boxes, self.std).mask(observed[:, None]).to_event(2)
+
+    def log_density(self, boxes: jax.Array, observed: jax.Array) -> jax.Array:
+        """log p(o = boxes | boxes), a scalar: the observed rows' identity terms."""
+        obj = dist.Normal(boxes, self.std).log_prob(boxes)
+        return jnp.sum(jnp.where(observed[:, None], obj, 0.0))
+
+    def __call__(self, boxes: jax.Array, observed: jax.Array, obs: jax.Array | None = None) -> jax.Array:
+        """Emit ``{name}/boxes`` (observed as ``obs`` [N, 5] when given); returns its value."""
+        with submodel_scope(self.name):
+            return numpyro.sample("boxes", self.distribution(boxes, observed), obs=obs)
+
+
+@dataclass(frozen=True)
 class SceneModel:
-    """Ego + N observed objects + M pedestrian slots + L observation slots, per step (module docstring).
+    """Ego + N observed objects + M pedestrian slots + L observation slots (module docstring).
 
     Attributes:
         pedestrians: the pedestrian slots, with their ``dynamics=``, ``visibility=`` and ``association=``.
         num_objects: N, observed objects (occluders) per step; M = N * slots_per_region.
-        ego_std: metres, ego dynamics noise per step.
-        object_std: metres (and radians), width of the objects' identity observation.
-        dt: seconds per step.
-        name: site-name prefix of the ego and object sites.
+        ego: the ego's motion (:class:`EgoMotion`).
+        objects: the objects' observations (:class:`ObservedObjects`).
+        name: the scope of every site.
     """
 
     pedestrians: PedestrianSlots = field(default_factory=PedestrianSlots)
     num_objects: int = 30
-    ego_std: float = 0.05
-    object_std: float = 0.05
-    dt: float = 0.1
+    ego: EgoMotion = field(default_factory=EgoMotion)
+    objects: ObservedObjects = field(default_factory=ObservedObjects)
     name: str = "scene"
 
     def __post_init__(self) -> None:
         if self.num_objects < 1:
             raise ValueError(f"SceneModel.num_objects must be >= 1, got {self.num_objects}")
-        for key in ("ego_std", "object_std", "dt"):
-            if not getattr(self, key) > 0:
-                raise ValueError(f"SceneModel.{key} must be positive, got {getattr(self, key)}")
 
     @property
-    def visibility(self) -> OcclusionPolygons:
+    def visibility(self) -> Visibility:
         return self.pedestrians.visibility
 
     @property
@@ -159,19 +208,23 @@ class SceneModel:
         """L."""
         return self.pedestrians.association.obs_slots(self.num_slots)
 
-    def polygons(self, inputs: StepInputs) -> Polygons:
-        """[N] occlusion polygons of the step's observed boxes, seen from the observed ego."""
-        return occlusion_polygons(inputs.ego, inputs.boxes, inputs.box_observed, self.visibility.reach)
+    def occluders(self, inputs: StepInputs) -> Any:
+        """The visibility's occluders of the step's boxes (the rows that hold one)."""
+        return self.visibility.occluders(inputs.boxes, inputs.box_observed)
+
+    def visibility_field(self, inputs: StepInputs) -> Any:
+        """The step's visibility field, seen from the observed ego."""
+        return self.visibility.field(inputs.ego, self.occluders(inputs))
 
     def initial_prior(self, inputs: StepInputs) -> SlotPrior:
-        """The t = 0 slot prior from the polygons of ``inputs`` (step 0)."""
-        return self.pedestrians.initial_prior(self.polygons(inputs))
+        """The t = 0 slot prior from the visibility regions of ``inputs`` (step 0)."""
+        return self.pedestrians.initial_prior(self.visibility.regions(inputs.ego, self.occluders(inputs)))
 
     def constant_log_density(self, inputs: StepInputs) -> jax.Array:
         """log p(ego_t | ego_{t-1}, u_t) + log p(objects_t): the terms that do not involve the pedestrians."""
-        ego = dist.Normal(inputs.ego_prev + inputs.action * self.dt, self.ego_std).log_prob(inputs.ego).sum()
-        obj = dist.Normal(inputs.boxes, self.object_std).log_prob(inputs.boxes)
-        return ego + jnp.sum(jnp.where(inputs.box_observed[:, None], obj, 0.0))
+        return self.ego.log_density(inputs.ego_prev, inputs.action, inputs.ego) + self.objects.log_density(
+            inputs.boxes, inputs.box_observed
+        )
 
     def check_inputs(self, inputs: StepInputs | SceneInputs) -> None:
         """Clear errors for wrong sizes (N, L) or non-finite values, before anything is compiled."""
@@ -186,28 +239,75 @@ class SceneModel:
             if not bool(jnp.all(jnp.isfinite(jnp.asarray(arr, float)))):
                 raise ValueError(f"{type(inputs).__name__}.{name} has a non-finite value")
 
+    def _ego_and_objects(
+        self, previous: jax.Array, action: jax.Array, ego: jax.Array | None, boxes: jax.Array, observed: jax.Array,
+        observe_boxes: bool,
+    ) -> tuple[jax.Array, Any]:
+        """A step's ego and object sites, then the visibility field from the ego they give (the observed
+        one, or the sampled one when ``ego`` is None). One definition for the step and the episode."""
+        ego = self.ego(previous, action, ego)
+        self.objects(boxes, observed, boxes if observe_boxes else None)
+        return ego, self.visibility.field(ego, self.visibility.occluders(boxes, observed))
+
     def __call__(self, inputs: StepInputs, prior: SlotPrior, observed: bool = True) -> None:
-        """The per-step NumPyro model; ``observed=False`` samples the ego, objects, flags and positions."""
-        name = self.name
-        mean = inputs.ego_prev + inputs.action * self.dt
-        ego = numpyro.sample(
-            f"{name}/ego", dist.Normal(mean, self.ego_std).to_event(1), obs=inputs.ego if observed else None
-        )
-        numpyro.sample(
-            f"{name}/objects",
-            dist.Normal(inputs.boxes, self.object_std).mask(inputs.box_observed[:, None]).to_event(2),
-            obs=inputs.boxes if observed else None,
-        )
-        polygons = occlusion_polygons(ego, inputs.boxes, inputs.box_observed, self.visibility.reach)
-        self.pedestrians(
-            prior,
-            polygons,
-            ego,
-            inputs.boxes,
-            inputs.box_observed,
-            inputs.flag if observed else None,
-            inputs.obs if observed else None,
-        )
+        """One step given its slot prior (the filtered belief, predicted): the model the slot filter's
+        CAVI solves. ``observed=False`` samples the ego, objects, flags and positions."""
+        with submodel_scope(self.name):
+            ego, field_ = self._ego_and_objects(
+                inputs.ego_prev, inputs.action, inputs.ego if observed else None, inputs.boxes,
+                inputs.box_observed, observed,
+            )
+            self.pedestrians(
+                prior, field_, ego, inputs.boxes, inputs.box_observed,
+                inputs.flag if observed else None, inputs.obs if observed else None,
+            )
+
+    def episode(self, inputs: SceneInputs, observed: bool = True) -> None:
+        """The whole episode of T steps as one program (eq. 6).
+
+        The ego follows its actions from ``inputs.ego_init``; the objects are the rows of
+        ``inputs.boxes`` / ``box_observed`` (given, their observations emitted); existence is drawn once
+        (``{name}/{slots}/exists_m``, with the prior of the step-0 regions); the states start in the
+        slots' Gaussian sum of those regions (``{name}/t0/{slots}/component_m``, ...) and follow the slot
+        dynamics' ``transition`` (``{name}/t{t}/{slots}/state_m``); every step's observations follow the PDA
+        (``{name}/t{t}/{slots}/{pda}/...``). Time is unrolled under ``numpyro.contrib.funsor.markov``
+        (numpyro 0.22's enumeration is wrong for enumerated sites inside ``scan``); the first step's
+        component is drawn before the loop, as every later state depends on it.
+
+        ``observed=False`` samples the ego, the object observations, the flags and reports (``inputs.ego``,
+        ``flag`` and ``obs`` are then not read), e.g. under ``numpyro.infer.Predictive``.
+        """
+        slots = self.pedestrians
+        t_count = inputs.ego_actions.shape[0]
+
+        def step(t: int, previous: jax.Array) -> tuple[jax.Array, Any]:
+            return self._ego_and_objects(
+                previous, inputs.ego_actions[t], inputs.ego[t] if observed else None, inputs.boxes[t],
+                inputs.box_observed[t], observed,
+            )
+
+        def reports(t: int) -> tuple[jax.Array | None, jax.Array | None]:
+            return (inputs.flag[t], inputs.obs[t]) if observed else (None, None)
+
+        with submodel_scope(self.name):
+            with submodel_scope("t0"):
+                ego, field_ = step(0, inputs.ego_init)
+            regions = self.visibility.regions(ego, self.visibility.occluders(inputs.boxes[0], inputs.box_observed[0]))
+            prior = slots.initial_prior(regions)
+            with submodel_scope(slots.name):
+                exists = slots.existence(prior.logit_exists)
+            with submodel_scope("t0"), submodel_scope(slots.name):
+                comps = slots.components(prior, inputs.boxes[0], inputs.box_observed[0])
+                states = slots.component_states(comps, full_state=True)
+                slots.observe(exists, [s[..., :2] for s in states], field_, ego, *reports(0))
+            for t in markov(range(1, t_count)):
+                with submodel_scope(f"t{t}"):
+                    ego, field_ = step(t, ego)
+                    with submodel_scope(slots.name):
+                        states = [
+                            numpyro.sample(f"state_{j}", slots.dynamics.transition(s)) for j, s in enumerate(states)
+                        ]
+                        slots.observe(exists, [s[..., :2] for s in states], field_, ego, *reports(t))
 
 
 # --------------------------------------------------------------------------------------------------

@@ -1,18 +1,10 @@
-"""The sensor as a sub-model: what the ego observes of a true scene, given a visibility model.
+"""The sensor as a sub-model: what the ego observes of a true scene, through a visibility model.
 
-At every step the ego receives
-
-- the states of the other objects (vehicle boxes) with an ``observed`` flag: valid and not hidden
-  (their centre) by the other vehicles;
-- ``L`` padded pedestrian observation slots, the paper's ``o^ped`` and ``o^I``: the visible
-  pedestrians fill the first slots in index order (a pedestrian is visible when it is valid, exists
-  and its position is hidden by no vehicle box), the rest are padding with flag 0. Which pedestrian
-  fills which slot is not part of the observation (that is the association problem of the PDA
-  model); it is returned as ground truth.
-
-:meth:`Sensor.observe` is the pure (jit-able) function; calling the sensor inside a NumPyro model
-emits the observation sites, with a narrow Gaussian of width ``noise_std`` standing in for the
-Dirac delta of an exact sensor and detection / false-alarm probabilities on the flags.
+Per step: the other vehicles' boxes with an ``observed`` flag (valid, centre not hidden), and ``L``
+padded pedestrian observation slots (the paper's ``o^ped``, ``o^I``) holding the visible pedestrians
+in index order; which pedestrian fills which slot is ground truth, not observation (the association
+problem). :meth:`Sensor.observe` is the pure function; calling the sensor in a NumPyro model emits
+the observation sites (docs/models/occlusion.rst, "What the ego observes").
 """
 
 from __future__ import annotations
@@ -28,7 +20,14 @@ import numpyro.distributions as dist
 from numpyro import handlers
 
 from navsds.datasets.types import Scene
-from navsds.models.visibility import BoxOccluders, OcclusionPolygons, boxes_from_tracks
+from navsds.models.visibility import OcclusionPolygons, Visibility, boxes_from_tracks
+
+
+def scene_boxes(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """(boxes [A, T, 5] of every agent, has_box [A, T] bool: valid with positive length and width)."""
+    t = scene.tracks
+    boxes = boxes_from_tracks(t.positions, t.headings, t.extents)
+    return boxes, t.valid & (t.extents[..., 0] > 0) & (t.extents[..., 1] > 0)
 
 
 class SensorInputs(NamedTuple):
@@ -63,11 +62,11 @@ def sensor_inputs(scene: Scene) -> SensorInputs:
     if tracks.ego_index is None:
         raise ValueError(f"scene {scene.id!r} has no ego track (tracks.ego_index is None)")
     ego, vehicles, peds = tracks.roles()
-    boxes = boxes_from_tracks(tracks.positions, tracks.headings, tracks.extents)
+    boxes, has_box = scene_boxes(scene)
     return SensorInputs(
         ego=jnp.asarray(tracks.positions[ego]),
         boxes=jnp.asarray(boxes[vehicles]),
-        box_valid=jnp.asarray(tracks.valid[vehicles] & (tracks.extents[vehicles, :, :2] > 0).all(-1)),
+        box_valid=jnp.asarray(has_box[vehicles]),
         pedestrians=jnp.asarray(tracks.positions[peds]),
         pedestrian_valid=jnp.asarray(tracks.valid[peds]),
         vehicle_index=vehicles,
@@ -114,7 +113,7 @@ class Sensor:
     """Ego sensor with a visibility model and ``num_slots`` pedestrian slots.
 
     Attributes:
-        visibility: the visibility sub-model (``hidden(ego, occluders, points, owner)``).
+        visibility: the :class:`~navsds.models.visibility.Visibility` that says what is hidden.
         num_slots: L, pedestrian observation slots per step.
         noise_std: metres, width of the Gaussian around the true state (stands in for a Dirac delta).
         p_detect: probability that a visible object is flagged observed.
@@ -123,7 +122,7 @@ class Sensor:
         name: scope prefix of the sites.
     """
 
-    visibility: OcclusionPolygons = field(default_factory=OcclusionPolygons)
+    visibility: Visibility = field(default_factory=OcclusionPolygons)
     num_slots: int = 4
     noise_std: float = 0.05
     p_detect: float = 0.99
@@ -150,12 +149,17 @@ class Sensor:
         m = inputs.pedestrians.shape[0]
         boxes_t = jnp.swapaxes(inputs.boxes, 0, 1)  # [T, N, 5]
         valid_t = jnp.swapaxes(inputs.box_valid, 0, 1)
-        occluders = BoxOccluders(boxes_t, valid_t)
-        own = jnp.arange(n)
-        object_hidden = self.visibility.hidden_over_time(inputs.ego, occluders, boxes_t[..., :2], own)  # [T, N]
-        object_observed = inputs.box_valid & ~object_hidden.T
         peds_t = jnp.swapaxes(inputs.pedestrians, 0, 1)  # [T, M, 2]
-        ped_hidden = self.visibility.hidden_over_time(inputs.ego, occluders, peds_t).T  # [M, T]
+        vis = self.visibility
+
+        def step(ego: jax.Array, boxes: jax.Array, valid: jax.Array, peds: jax.Array):
+            # a vehicle's own box does not hide its centre
+            field = vis.field(ego, vis.occluders(boxes, valid))
+            return vis.hidden(field, boxes[:, :2], jnp.arange(n)), vis.hidden(field, peds)
+
+        object_hidden, ped_hidden = jax.vmap(step)(inputs.ego, boxes_t, valid_t, peds_t)  # [T, N], [T, M]
+        object_observed = inputs.box_valid & ~object_hidden.T
+        ped_hidden = ped_hidden.T  # [M, T]
         alive = jnp.ones(m, bool) if exists is None else jnp.asarray(exists, bool)
         visible = inputs.pedestrian_valid & ~ped_hidden & alive[:, None]
         obs, flag, who, dropped = jax.vmap(_pack_slots, in_axes=(1, 0, None, None))(

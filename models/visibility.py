@@ -1,34 +1,17 @@
-"""Visibility: what a sensor at the ego can see past the other vehicles' boxes.
+"""Visibility: what a sensor at the ego can see past the other vehicles' boxes, as one protocol.
 
-Two sub-models with one interface, ``hidden(ego, occluders, points) -> [P] bool`` (and
-``hidden_over_time`` vmapped over steps), so the pedestrian models take either as ``visibility=``:
-
-- :class:`LineOfSight`: the paper's eq. 2. A pedestrian is visible when it lies on the far side of the
-  line through the ego and the occluder's corner (the side away from the occluder). The paper writes
-  the line as a slope, ``y_p > y_e + (y_c - y_e) / (x_c - x_e) (x_p - x_e)``, which divides by zero
-  when the ego and the corner share an x coordinate and flips meaning for an occluder on the other
-  side of the road. Here it is a segment-intersection test: the point is hidden iff the segment from
-  the point to a reference point inside the occluder does *not* cross the sight line, i.e. both lie on
-  the same side of it. Only orientation signs (2-D cross products) are used: no division.
-- :class:`OcclusionPolygons`: for every occluding box, the convex polygon spanned by the box and the
-  two points where the sight lines through its extreme (tangent) corners reach ``reach`` metres beyond
-  those corners. A point is hidden iff it lies strictly inside some polygon, i.e. strictly left of every
-  counter-clockwise edge. :func:`occlusion_polygons` / :func:`points_hidden` are the JAX
-  implementation (pure, jit-able, vmapped over points, polygons and steps);
-  :func:`shapely_polygons` / :func:`shapely_hidden` build the same polygons with shapely for
-  validation and plotting, by an independent route (tangent corners from the convex hull of the ego
-  and the box). Points within :data:`BOUNDARY_TOLERANCE` of a polygon edge may be classified
-  differently by the two (float rounding on the edge); everywhere else they agree exactly.
-
-Geometry conventions: a box is ``[cx, cy, heading, length, width]`` (metres, radians counter-clockwise
-from +x; length along the heading). Corners are listed counter-clockwise. The visibility models are
-deterministic geometry: they emit no sample sites.
+Every consumer (the sensor, the pedestrian models, the slots' CAVI guide and filter, the validation)
+goes through :class:`Visibility`: occluders from a step's boxes, a field prepared once per step from the
+ego and the occluders, then which points it hides and how likely a point is detected.
+:class:`LineOfSight` (the paper's eq. 2) and :class:`OcclusionPolygons` implement it; the shapely
+functions build the polygons by an independent route, for validation and plots. The geometry and its
+derivations: ``docs/models/visibility.rst``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -73,60 +56,15 @@ def boxes_from_tracks(positions: np.ndarray, headings: np.ndarray, extents: np.n
     return np.concatenate([positions, headings[..., None], extents[..., :2]], axis=-1)
 
 
-# --------------------------------------------------------------------------------------------------
-# LineOfSight (eq. 2)
+class BoxOccluders(NamedTuple):
+    """Oriented boxes as occluders: ``boxes`` [..., K, 5] (cx, cy, heading, length, width), ``valid`` [..., K]."""
 
-
-def line_of_sight_hidden(ego: jax.Array, corners: jax.Array, inside: jax.Array, valid: jax.Array,
-                         points: jax.Array) -> jax.Array:
-    """[P] bool: the paper's eq. 2 against K occluders, hidden iff hidden by any.
-
-    A point is hidden by occluder k when it lies strictly on the occluder's side of the line through
-    the ego and the corner: the orientation of (ego, corner, point) has the sign of (ego, corner,
-    inside). Points exactly on the line count as visible, as in eq. 2's strict inequality.
-
-    Args:
-        ego: [2] sensor position (metres).
-        corners: [K, 2] each occluder's corner the sight line grazes.
-        inside: [K, 2] a point inside each occluder (its centre): it says which side is the shadow.
-        valid: [K] bool, occluders to use.
-        points: [P, 2] query points.
-    """
-    ray = corners - ego  # [K, 2]
-    side_occluder = cross2(ray, inside - ego)  # [K]
-    side_point = cross2(ray[None], points[:, None] - ego)  # [P, K]
-    same = (side_point * side_occluder[None]) > 0
-    return jnp.any(same & valid[None], axis=1)
-
-
-class CornerOccluders(NamedTuple):
-    """Occluders of :class:`LineOfSight`: ``corners`` [..., K, 2], ``inside`` [..., K, 2], ``valid`` [..., K]."""
-
-    corners: jax.Array
-    inside: jax.Array
+    boxes: jax.Array
     valid: jax.Array
 
 
-@dataclass(frozen=True)
-class LineOfSight:
-    """The paper's eq. 2 line-of-sight test (see :func:`line_of_sight_hidden`); occluders are
-    :class:`CornerOccluders`."""
-
-    def hidden(self, ego: jax.Array, occluders: CornerOccluders, points: jax.Array) -> jax.Array:
-        """[P] bool for ``ego`` [2] and ``points`` [P, 2]."""
-        return line_of_sight_hidden(ego, occluders.corners, occluders.inside, occluders.valid, points)
-
-    def hidden_over_time(self, ego: jax.Array, occluders: CornerOccluders, points: jax.Array) -> jax.Array:
-        """[T, P] bool for ``ego`` [T, 2], occluders with a leading [T] and ``points`` [T, P, 2]."""
-        return jax.vmap(self.hidden)(ego, occluders, points)
-
-
-# --------------------------------------------------------------------------------------------------
-# OcclusionPolygons: JAX
-
-
 class Polygons(NamedTuple):
-    """Convex occlusion polygons, counter-clockwise.
+    """Convex polygons, counter-clockwise.
 
     Attributes:
         vertices: [..., K, 5, 2] metres. Edge i runs from vertex i to vertex i + 1 (mod 5); when the
@@ -139,24 +77,97 @@ class Polygons(NamedTuple):
     valid: jax.Array
 
 
-def _polygon(ego: jax.Array, box: jax.Array, reach: float) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """The occlusion polygon of one box [5] seen from ``ego`` [2]; see :class:`Polygons`.
+# --------------------------------------------------------------------------------------------------
+# The protocol
 
-    Worked in the box's frame, where the faces the ego sees follow from which of the eight regions
-    around the box it is in: beyond one end or side (``|e_x| > l/2`` or ``|e_y| > w/2``, not both) it sees
-    that face, whose two corners are the tangent corners; beyond a corner (both) it sees the two faces
-    that meet there, and the tangent corners are that corner's two neighbours. So the tangents come
-    from the ego's signs in that frame, with no search over the corners: one cosine and sine, a handful
-    of selects, and every quantity elementwise over a ``vmap`` of boxes. Measured against a search
-    (six corner crosses, then a select chain per vertex): a 100-frame batch about 10 % faster, the same
-    polygons. Vertices are computed relative to the ego and shifted back last."""
+
+class Visibility(Protocol):
+    """What a sensor at the ego sees at one step, given the occluders (module docstring).
+
+    A field is one step's: no leading time axis (:func:`hidden_over_time` vmaps over steps). Points
+    are metres, ``[P, 2]``; ``owner`` [P] int is the occluder each point belongs to (its own box does
+    not hide it), -1 for none.
+
+    - ``occluders(boxes [..., K, 5], valid [..., K])``: the occluders of the step's boxes;
+    - ``field(ego [2], occluders)``: the pytree every query of that step reads, built once;
+    - ``hidden(field, points, owner=None) -> [P] bool``: the points the ego cannot see;
+    - ``detection_probability(field, points, owner=None) -> [P]``: how likely an object at each point
+      is detected. A deterministic rule answers bool, ``~hidden`` (certain either way), and its consumers
+      keep it an indicator; a learned sensor answers float in [0, 1];
+    - ``regions(ego [2], occluders) -> Polygons``: convex regions [K, 5, 2] where a pedestrian nobody
+      has seen may stand, one per occluder, inside the hidden set (the slots' t = 0 prior is placed
+      in them).
+    """
+
+    def occluders(self, boxes: jax.Array, valid: jax.Array) -> Any: ...
+
+    def field(self, ego: jax.Array, occluders: Any) -> Any: ...
+
+    def hidden(self, field: Any, points: jax.Array, owner: jax.Array | None = None) -> jax.Array: ...
+
+    def detection_probability(self, field: Any, points: jax.Array, owner: jax.Array | None = None) -> jax.Array: ...
+
+    def regions(self, ego: jax.Array, occluders: Any) -> Polygons: ...
+
+
+def hidden_over_time(visibility: Visibility, ego: jax.Array, occluders: Any, points: jax.Array,
+                     owner: jax.Array | None = None) -> jax.Array:
+    """[T, P] bool: ``visibility.hidden`` at every step, for ``ego`` [T, 2], occluders with a leading
+    [T] and ``points`` [T, P, 2] (or [P, 2], the same at every step); ``owner`` [P] as in
+    :class:`Visibility`."""
+
+    def one(e: jax.Array, o: Any, p: jax.Array) -> jax.Array:
+        return visibility.hidden(visibility.field(e, o), p, owner)
+
+    return jax.vmap(one, in_axes=(0, 0, 0 if points.ndim == 3 else None))(ego, occluders, points)
+
+
+def _not_owned(hits: jax.Array, owner: jax.Array | None) -> jax.Array:
+    """``hits`` [K, P] with each point's own occluder (``owner`` [P], -1 for none) struck off."""
+    if owner is None:
+        return hits
+    return hits & (owner[None, :] != jnp.arange(hits.shape[0])[:, None])
+
+
+# --------------------------------------------------------------------------------------------------
+# The faces a box shows the ego
+
+
+class _BoxView(NamedTuple):
+    """A box seen from the ego, in the box's frame (x along the heading) relative to the ego:
+    ``c``, ``s`` the heading's cosine and sine, ``ex``, ``ey`` the ego, ``half_l``, ``half_w`` the box's
+    half extents, and the left tangent corner (``lx``, ``ly``), the middle vertex (``mx``, ``my``)
+    and the right tangent corner (``rx``, ``ry``)."""
+
+    c: jax.Array
+    s: jax.Array
+    ex: jax.Array
+    ey: jax.Array
+    half_l: jax.Array
+    half_w: jax.Array
+    lx: jax.Array
+    ly: jax.Array
+    mx: jax.Array
+    my: jax.Array
+    rx: jax.Array
+    ry: jax.Array
+
+
+def _box_view(ego: jax.Array, box: jax.Array) -> _BoxView:
+    """The tangent corners of one box [5] seen from ``ego`` [2], without a search over the corners.
+
+    In the box's frame the faces the ego sees follow from which of the eight regions around the box
+    it is in: beyond one end or side (``|e_x| > l/2`` or ``|e_y| > w/2``, not both) it sees that face,
+    whose two corners are the tangent corners; beyond a corner (both) it sees the two faces that meet
+    there, and the tangent corners are that corner's two neighbours. So the tangents come from the
+    ego's signs in that frame: one cosine and sine, a handful of selects, every quantity elementwise
+    over a ``vmap`` of boxes."""
     c, s = jnp.cos(box[2]), jnp.sin(box[2])
     half_l, half_w = 0.5 * box[3], 0.5 * box[4]
     dx, dy = ego[0] - box[0], ego[1] - box[1]
     ex, ey = c * dx + s * dy, c * dy - s * dx  # the ego in the box frame, metres
     # The barriers keep what every vertex shares computed once: without them XLA's CPU backend fuses
-    # each output coordinate on its own and re-derives the rotation and the tangents inside every
-    # fusion (measured: 2.2 -> 1.0-1.2 us per 50-box frame, 6.4 -> 5.3 us per frame with the test).
+    # each output coordinate on its own and re-derives the rotation and the tangents inside every fusion.
     c, s, ex, ey = jax.lax.optimization_barrier((c, s, ex, ey))
     # On a face's line (|e_x| = l/2, say) the sight line through that face's corners grazes the face: the
     # farther corner is the tangent one, as beyond the corner, and as the convex hull of the shapely
@@ -181,9 +192,121 @@ def _polygon(ego: jax.Array, box: jax.Array, reach: float) -> tuple[jax.Array, j
     mx = jnp.where(at_corner, sx * half_l - ex, 0.5 * (lx + rx))
     my = jnp.where(at_corner, sy * half_w - ey, 0.5 * (ly + ry))
     lx, ly, mx, my, rx, ry = jax.lax.optimization_barrier((lx, ly, mx, my, rx, ry))
+    return _BoxView(c, s, ex, ey, half_l, half_w, lx, ly, mx, my, rx, ry)
 
-    # x and y apart, not [2]-vectors: with vectors (and jnp.linalg.norm, a reduction) a batch of frames
-    # measured about 25 % slower
+
+def _casts_shadow(box: jax.Array, view: _BoxView) -> jax.Array:
+    """The box has an area and the ego is outside it: otherwise there is no shadow to speak of."""
+    return (box[3] > 0) & (box[4] > 0) & ((jnp.abs(view.ex) > view.half_l) | (jnp.abs(view.ey) > view.half_w))
+
+
+# --------------------------------------------------------------------------------------------------
+# LineOfSight (eq. 2)
+
+
+def line_of_sight_hidden(ego: jax.Array, corners: jax.Array, inside: jax.Array, valid: jax.Array,
+                         points: jax.Array, owner: jax.Array | None = None) -> jax.Array:
+    """[P] bool: the paper's eq. 2 against K occluders, hidden iff hidden by any.
+
+    A point is hidden by occluder k when it lies strictly on the occluder's side of the line through
+    the ego and the corner: the orientation of (ego, corner, point) has the sign of (ego, corner,
+    inside). Points exactly on the line count as visible, as in eq. 2's strict inequality. Only
+    orientation signs (2-D cross products) are used: no division.
+
+    Args:
+        ego: [2] sensor position (metres).
+        corners: [K, 2] each occluder's corner the sight line grazes.
+        inside: [K, 2] a point inside each occluder (its centre): it says which side is the shadow.
+        valid: [K] bool, occluders to use.
+        points: [P, 2] query points.
+        owner: [P] int, the occluder each point belongs to (it does not hide its own), -1 for none.
+    """
+    ray = corners - ego  # [K, 2]
+    side_occluder = cross2(ray, inside - ego)  # [K]
+    side_point = cross2(ray[:, None], points[None] - ego)  # [K, P]
+    same = (side_point * side_occluder[:, None]) > 0
+    return jnp.any(_not_owned(same & valid[:, None], owner), axis=0)
+
+
+class SightLines(NamedTuple):
+    """The field of :class:`LineOfSight` at one step: the ``ego`` [2] and per occluder the ``corners``
+    [K, 2] its sight line grazes, a point ``inside`` [K, 2] it (its centre) and ``valid`` [K] bool."""
+
+    ego: jax.Array
+    corners: jax.Array
+    inside: jax.Array
+    valid: jax.Array
+
+
+def _sight_line(ego: jax.Array, box: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(the corner [2] eq. 2's sight line grazes, whether the box casts a shadow) for one box [5]."""
+    view = _box_view(ego, box)
+    # the farther of the two tangent corners (module docstring of LineOfSight: why)
+    left = view.lx**2 + view.ly**2 >= view.rx**2 + view.ry**2
+    u, v = jnp.where(left, view.lx, view.rx), jnp.where(left, view.ly, view.ry)
+    corner = jnp.stack([view.c * u - view.s * v, view.s * u + view.c * v]) + ego
+    return corner, _casts_shadow(box, view)
+
+
+@dataclass(frozen=True)
+class LineOfSight:
+    """The paper's eq. 2: a point is hidden by an occluder when it lies beyond the straight sight line
+    from the ego through the occluder's corner, on the occluder's side (:func:`line_of_sight_hidden`).
+
+    Corners from the boxes: of the two tangent corners a box shows the ego (the corners its sight lines
+    graze), the farther one. In the paper's setting, an ego approaching a parked car beside its lane,
+    that is the car's front corner by the road, and its sight line bounds the ground the car hides
+    ahead of it; the nearer tangent's line would hide the road beyond the car. One straight line per
+    occluder is eq. 2's simplification, and it shows: each occluder hides a half-plane, unbounded
+    (behind the ego too, beyond any reach), and once the ego has passed the car's head the line hides
+    ground ahead of the car the ego does see. A box without area, or with the ego inside, hides nothing.
+
+    Attributes:
+        region_reach: metres that the t = 0 regions (:meth:`regions`) extend beyond the tangent corners.
+            Eq. 2 bounds no region of its own, so a pedestrian nobody has seen is placed in the part of
+            each half-plane behind the box: the box's occlusion polygon, which lies inside the half-plane.
+    """
+
+    region_reach: float = 20.0
+
+    def __post_init__(self) -> None:
+        if not self.region_reach > 0:
+            raise ValueError(f"LineOfSight.region_reach must be positive, got {self.region_reach}")
+
+    def occluders(self, boxes: jax.Array, valid: jax.Array) -> BoxOccluders:
+        return BoxOccluders(boxes, valid)
+
+    def field(self, ego: jax.Array, occluders: BoxOccluders) -> SightLines:
+        """The sight line of every box [K] from ``ego`` [2]."""
+        corners, ok = jax.vmap(_sight_line, in_axes=(None, 0))(ego, occluders.boxes)
+        return SightLines(ego, corners, occluders.boxes[:, :2], ok & occluders.valid)
+
+    def hidden(self, field: SightLines, points: jax.Array, owner: jax.Array | None = None) -> jax.Array:
+        """[P] bool for ``points`` [P, 2]."""
+        return line_of_sight_hidden(field.ego, field.corners, field.inside, field.valid, points, owner)
+
+    def detection_probability(self, field: SightLines, points: jax.Array,
+                              owner: jax.Array | None = None) -> jax.Array:
+        """[P] bool: ``~hidden`` (a deterministic rule)."""
+        return ~self.hidden(field, points, owner)
+
+    def regions(self, ego: jax.Array, occluders: BoxOccluders) -> Polygons:
+        """The occlusion polygons of the boxes with reach ``region_reach`` (class docstring)."""
+        return occlusion_polygons(ego, occluders.boxes, occluders.valid, self.region_reach)
+
+
+# --------------------------------------------------------------------------------------------------
+# OcclusionPolygons: JAX
+
+
+def _polygon(ego: jax.Array, box: jax.Array, reach: float) -> tuple[jax.Array, jax.Array]:
+    """The occlusion polygon of one box [5] seen from ``ego`` [2]; see :class:`Polygons`. Vertices are
+    computed relative to the ego and shifted back last."""
+    view = _box_view(ego, box)
+    c, s = view.c, view.s
+
+    # x and y apart, not [2]-vectors: with vectors (and jnp.linalg.norm, a reduction) XLA's CPU code for
+    # a batch of frames is slower
     def world(u: jax.Array, v: jax.Array) -> tuple[jax.Array, jax.Array]:
         return c * u - s * v, s * u + c * v
 
@@ -192,11 +315,10 @@ def _polygon(ego: jax.Array, box: jax.Array, reach: float) -> tuple[jax.Array, j
         scale = 1.0 + reach * jax.lax.rsqrt(u * u + v * v)
         return world(scale * u, scale * v)
 
-    relative = jnp.stack([jnp.stack(v) for v in (world(lx, ly), world(mx, my), world(rx, ry), far(rx, ry),
-                                                 far(lx, ly))])
-    # The box must have an area and the ego must be outside it, or there is no shadow to speak of.
-    ok = (box[3] > 0) & (box[4] > 0) & ((jnp.abs(ex) > half_l) | (jnp.abs(ey) > half_w))
-    return relative + ego, ok
+    relative = jnp.stack([jnp.stack(v) for v in (world(view.lx, view.ly), world(view.mx, view.my),
+                                                 world(view.rx, view.ry), far(view.rx, view.ry),
+                                                 far(view.lx, view.ly))])
+    return relative + ego, _casts_shadow(box, view)
 
 
 def occlusion_polygons(ego: jax.Array, boxes: jax.Array, valid: jax.Array | None = None,
@@ -231,10 +353,9 @@ def points_inside_halfplanes(points: jax.Array, planes: jax.Array) -> jax.Array:
     """[..., K, P] bool: point p [P, 2] strictly inside convex region k of ``planes`` [..., K, E, 3]
     (every ``a p_x + b p_y + c > 0``; :func:`polygon_halfplanes`).
 
-    Laid out regions x edges x points, points last, so that XLA vectorises over the points (2-4x faster
-    on CPU than points first), and ``all`` over the edges' compares rather than ``min`` over their values:
-    XLA's CPU float min-reduction is the slow path here (3-5x slower in float32, 7-13x in float64, for
-    50 polygons x 200 points on the 2-core machine)."""
+    Laid out regions x edges x points, points last, so that XLA vectorises over the points, and ``all``
+    over the edges' compares rather than ``min`` over their values: XLA's CPU float min-reduction is the
+    slow path here (bench/README.md, the visibility entries)."""
     value = planes[..., 0, None] * points[:, 0] + planes[..., 1, None] * points[:, 1] + planes[..., 2, None]
     return jnp.all(value > 0.0, axis=-2)
 
@@ -250,21 +371,14 @@ def points_hidden(polygons: Polygons, points: jax.Array, owner: jax.Array | None
     """[P] bool: point p inside any polygon. ``owner`` [P] int: index of the box a point belongs to
     (its own box does not hide it), -1 for none."""
     inside = points_inside_halfplanes(points, polygon_halfplanes(polygons))  # [K, P]: points last
-    if owner is not None:
-        inside = inside & (owner[None, :] != jnp.arange(inside.shape[0])[:, None])
-    return jnp.any(inside, axis=0)
-
-
-class BoxOccluders(NamedTuple):
-    """Occluders of :class:`OcclusionPolygons`: ``boxes`` [..., K, 5], ``valid`` [..., K] bool."""
-
-    boxes: jax.Array
-    valid: jax.Array
+    return jnp.any(_not_owned(inside, owner), axis=0)
 
 
 @dataclass(frozen=True)
 class OcclusionPolygons:
-    """Occlusion polygons of oriented boxes (module docstring).
+    """For every occluding box, the convex polygon spanned by the box and the two points where the
+    sight lines through its tangent corners reach ``reach`` metres beyond those corners; a point is
+    hidden iff it lies strictly inside some polygon. Its field is the step's :class:`Polygons`.
 
     Attributes:
         reach: metres the shadow extends beyond the tangent corners (default 20).
@@ -276,21 +390,25 @@ class OcclusionPolygons:
         if not self.reach > 0:
             raise ValueError(f"OcclusionPolygons.reach must be positive, got {self.reach}")
 
-    def polygons(self, ego: jax.Array, occluders: BoxOccluders) -> Polygons:
+    def occluders(self, boxes: jax.Array, valid: jax.Array) -> BoxOccluders:
+        return BoxOccluders(boxes, valid)
+
+    def field(self, ego: jax.Array, occluders: BoxOccluders) -> Polygons:
+        """The occlusion polygon [K] of every box seen from ``ego`` [2]."""
         return occlusion_polygons(ego, occluders.boxes, occluders.valid, self.reach)
 
-    def hidden(self, ego: jax.Array, occluders: BoxOccluders, points: jax.Array,
-               owner: jax.Array | None = None) -> jax.Array:
-        """[P] bool for ``ego`` [2], occluders [K, ...], ``points`` [P, 2] (``owner``: :func:`points_hidden`)."""
-        return points_hidden(self.polygons(ego, occluders), points, owner)
+    def hidden(self, field: Polygons, points: jax.Array, owner: jax.Array | None = None) -> jax.Array:
+        """[P] bool for ``points`` [P, 2] (:func:`points_hidden`)."""
+        return points_hidden(field, points, owner)
 
-    def hidden_over_time(self, ego: jax.Array, occluders: BoxOccluders, points: jax.Array,
-                         owner: jax.Array | None = None) -> jax.Array:
-        """[T, P] bool for ``ego`` [T, 2], occluders with a leading [T], ``points`` [T, P, 2] or [P, 2]."""
-        points_axis = 0 if points.ndim == 3 else None
-        if owner is None:
-            return jax.vmap(self.hidden, in_axes=(0, 0, points_axis))(ego, occluders, points)
-        return jax.vmap(self.hidden, in_axes=(0, 0, points_axis, None))(ego, occluders, points, owner)
+    def detection_probability(self, field: Polygons, points: jax.Array,
+                              owner: jax.Array | None = None) -> jax.Array:
+        """[P] bool: ``~hidden`` (a deterministic rule)."""
+        return ~self.hidden(field, points, owner)
+
+    def regions(self, ego: jax.Array, occluders: BoxOccluders) -> Polygons:
+        """The polygons themselves: what the boxes hide is where a pedestrian nobody has seen can be."""
+        return self.field(ego, occluders)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -301,7 +419,9 @@ def shapely_polygons(ego: np.ndarray, boxes: np.ndarray, valid: np.ndarray | Non
                      reach: float = 20.0) -> list[shapely.Polygon | None]:
     """The occlusion polygon of every box [K, 5] from ``ego`` [2], built with shapely; None where the
     box is masked, has no area, or contains the ego. The tangent corners are the ego's neighbours on
-    the convex hull of the ego and the box corners."""
+    the convex hull of the ego and the box corners. Points within :data:`BOUNDARY_TOLERANCE` of an
+    edge may be classified differently from :func:`occlusion_polygons` (float rounding on the edge);
+    everywhere else the two agree exactly."""
     ego = np.asarray(ego, dtype=np.float64)
     boxes = np.asarray(boxes, dtype=np.float64)
     corners = box_corners_numpy(boxes)

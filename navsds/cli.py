@@ -45,8 +45,8 @@ def _data_summary(args: argparse.Namespace) -> int:
 def _format_confusion(result: dict, title: str) -> str:
     lines = [
         title,
-        f"reach {result['reach']:g} m, max range {result['max_range']:g} m, criterion {result['criterion']}",
-        "positive = hidden (model: inside an occlusion polygon; lidar: num_interior_pts == 0)",
+        f"visibility {result['visibility']}, max range {result['max_range']:g} m, criterion {result['criterion']}",
+        "positive = hidden (model: hidden by the other vehicles; lidar: num_interior_pts == 0)",
         "",
         "                 lidar hidden  lidar seen",
         f"model hidden     {result['tp']:>12}  {result['fp']:>10}",
@@ -70,18 +70,35 @@ def _format_confusion(result: dict, title: str) -> str:
     return "\n".join(lines)
 
 
-def _occlusion_validate(args: argparse.Namespace) -> int:
-    from navsds.evaluation.occlusion import validate_av2_path
+#: ``--visibility`` choices: the visibility models of ``navsds.models.visibility`` by name.
+VISIBILITIES = ("polygons", "los")
 
-    result = validate_av2_path(args.path, reach=args.reach, max_range=args.max_range, criterion=args.criterion)
+
+def _visibility(name: str, reach: float | None):
+    """The visibility model ``--visibility name`` selects; ``--reach`` (metres) is the polygons'."""
+    from navsds.models.visibility import LineOfSight, OcclusionPolygons
+
+    if name == "los":
+        if reach is not None:
+            raise ValueError("--reach applies to --visibility polygons only (line of sight hides a half-plane)")
+        return LineOfSight()
+    return OcclusionPolygons() if reach is None else OcclusionPolygons(reach)
+
+
+def _occlusion_validate(args: argparse.Namespace) -> int:
+    from navsds.evaluation.visibility_validation import validate_av2_path
+
+    result = validate_av2_path(args.path, visibility=_visibility(args.visibility, args.reach),
+                               max_range=args.max_range, criterion=args.criterion)
     print(json.dumps(result) if args.json else _format_confusion(result, args.path))
     return 0
 
 
 def _occlusion_scan(args: argparse.Namespace) -> int:
-    from navsds.evaluation.occlusion import scan_womd
+    from navsds.evaluation.visibility_validation import scan_womd
+    from navsds.models.visibility import OcclusionPolygons
 
-    summaries = [scan.summary() for scan in scan_womd(args.path, reach=args.reach)]
+    summaries = [scan.summary() for scan in scan_womd(args.path, OcclusionPolygons(args.reach))]
     if args.json:
         print(json.dumps(summaries))
         return 0
@@ -159,13 +176,14 @@ def _occlusion_run(args: argparse.Namespace) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from navsds.evaluation.experiments.occlusion import default_model, run_occlusion, synthetic_scenes
+    from navsds.evaluation.experiments.occlusion_benchmark import default_model, run_occlusion, synthetic_scenes
 
+    model = default_model(args.num_objects, _visibility(args.visibility, None))
     if args.data:
         scenes = list(iter_scenes(args.data, args.format))
     else:
         scenes = synthetic_scenes(args.scenes, args.seed)
-    run_occlusion(scenes, args.out, model=default_model(args.num_objects), prior_exists=args.prior_exists)
+    run_occlusion(scenes, args.out, model=model, prior_exists=args.prior_exists)
     print((Path(args.out) / "occlusion.md").read_text())
     # the figures exist only where some scene had a revealed hidden pedestrian
     names = ["occlusion.csv", "occlusion.md", "slot_beliefs.png", "slot_beliefs.gif"]
@@ -233,13 +251,19 @@ def build_parser() -> argparse.ArgumentParser:
     occlusion_commands = occlusion.add_subparsers(dest="occlusion_command", required=True)
     validate = occlusion_commands.add_parser(
         "validate",
-        help="occlusion polygons against AV2 lidar labels",
+        help="a visibility model (occlusion polygons, line of sight) against AV2 lidar labels",
         description="For every annotated vehicle and pedestrian box of an Argoverse 2 sensor log within range, "
-        "compare 'hidden from the ego by the other vehicles' (occlusion polygons) with the lidar label "
+        "compare 'hidden from the ego by the other vehicles' (the visibility model) with the lidar label "
         "num_interior_pts == 0. Positive = hidden.",
     )
     validate.add_argument("path", metavar="PATH", help="an AV2 sensor log folder (or a folder of them)")
-    validate.add_argument("--reach", type=float, default=20.0, help="shadow length beyond the occluder, m (20)")
+    validate.add_argument(
+        "--visibility", choices=VISIBILITIES, default="polygons",
+        help="occlusion polygons (default) or line of sight (the paper's eq. 2)",
+    )
+    validate.add_argument(
+        "--reach", type=float, default=None, help="shadow length beyond the occluder, m (20; polygons only)"
+    )
     validate.add_argument("--max-range", type=float, default=100.0, help="boxes within this distance, m (100)")
     validate.add_argument(
         "--criterion",
@@ -262,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     occ_run = occlusion_commands.add_parser(
         "run",
         help="the occlusion benchmark: PDA slots against occlusion-unaware and fixed-prior baselines",
-        description="Hide every pedestrian the occlusion polygons say the ego cannot see, filter each scene with the "
+        description="Hide every pedestrian the visibility model says the ego cannot see, filter each scene with the "
         "PDA slot model, and score existence (Brier, log loss), position at reveal, GOSPA, false-alarm mass and "
         "commit earliness against the truth. Without --data: synthetic scenes. Writes occlusion.md, occlusion.csv, "
         "and for the first scene where the filter catches a revealed hidden pedestrian (else the first with one) "
@@ -273,6 +297,11 @@ def build_parser() -> argparse.ArgumentParser:
     occ_run.add_argument("--format", choices=FORMATS, default="auto", help="source format (default: detect)")
     occ_run.add_argument("--out", default="occlusion", help="output folder (default ./occlusion)")
     occ_run.add_argument("--scenes", type=int, default=8, help="synthetic scenes without --data (8)")
+    occ_run.add_argument(
+        "--visibility", choices=VISIBILITIES, default="polygons",
+        help="what the ego cannot see, for the sensor and the model: occlusion polygons (default, 20 m reach) or "
+        "line of sight (the paper's eq. 2)",
+    )
     occ_run.add_argument("--seed", type=int, default=0, help="synthetic seed (0)")
     occ_run.add_argument(
         "--num-objects",

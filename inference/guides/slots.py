@@ -1,62 +1,19 @@
 """CAVI guide of one step of :class:`~navsds.models.scene.SceneModel`: the paper's structured posterior
 ``prod_m Q(I_m) Q(z_m, s_m | I_m) prod_l Q(c_l)``.
 
-Family. ``Q(I_m)`` Bernoulli; given ``I_m = 1``, ``Q(z_m)`` categorical over the K components of the
-slot's Gaussian-sum prior (:func:`~navsds.models.association.gaussian_sum`) and ``Q(s_m | z_m)``
-Gaussian, the prior component tilted by a Gaussian pseudo-observation:
-``Q(s | z, I = 1) ∝ N(s; x_z, R) exp(-W |H s - ybar|^2 / (2 sigma^2))`` (one ``W_m``, ``ybar_m`` per slot);
-given ``I_m = 0``, ``Q(z, s | I = 0)`` is the prior (nothing observes a pedestrian that does not exist,
-so that is optimal). ``Q(c_l)`` categorical over the M slots. ``Q(s_m | I_m = 1)`` as a whole is the
-Gaussian mixture; the filter reads its mean and covariance.
-
-Approximations of the visibility indicator ``v``, the only non-conjugate part of the model
-(:mod:`navsds.models.association` states the exact model, which the NumPyro sites implement):
-
-- A1, flagged slots: a detection explained by slot m has ``H s_m`` within ``sigma`` (narrow) of the
-  report ``y_l``, so its visibility is evaluated at the report, ``v(H s_m) ~ v(y_l)``: exact in the
-  Dirac limit ``sigma -> 0``, wrong only for reports within a few sigma of a shadow's edge;
-- A2, unflagged slots (missed detections): ``v(H s_m)`` is taken constant over each component and
-  evaluated at its node, ``v(H x_mk)`` (the K = n^2 Gauss-Hermite nodes of the slot's Gaussian,
-  tested against the occlusion polygons with the inequalities of
-  :func:`~navsds.models.visibility.points_hidden`): a K-point quadrature of ``E_Q[v]``, exact when
-  ``spread = 1`` (the components are then point masses on the nodes);
-- A2', with ``PedestrianSlots.visibility_points`` n' > 1 instead of A2: each component's visibility is
-  a Bernoulli latent with probability ``f_mk``, its visible share by an n'^2-point Gauss-Hermite rule
-  over the component's own Gaussian ``N(x_mk, R)``, so a component that straddles a shadow's edge is
-  seen in part; its missed-detection factor is ``log(1 - f + f e^beta)`` and Q(v | z) is tilted, still
-  closed form (A2 is the case f in {0, 1}).
-
-The ELBO below is that of the model with A1 and A2 (or A2'); where both are exact (spread = 1, no report
-near a shadow's edge) it is the NumPyro model's ELBO (tested against TraceEnum_ELBO and Trace_ELBO).
-
-With these two, every coordinate update is closed form and exact:
-
-- ``Q(c_l = m) ∝ exp(E_Q[I_m Delta_l(z_m, s_m)])``, with ``Delta_l`` the log-likelihood ratio of slot m
-  explaining slot l against "nothing there" (:func:`association_logits`);
-- given ``Q(c)``, the slots decouple and each block ``(I_m, z_m, s_m)`` gets its exact tilted
-  posterior (:func:`block_update`): ``W_m = sum_l Q(c_l = m) a_l``, ``ybar_m`` the weighted mean of the
-  reports (``a_l`` = flagged and visible), a Kalman update of every component, component weights
-  from the components' evidence and the missed-detection term, ``Q(I_m)`` from the slot's evidence.
-
-A sweep is the two updates in turn; each maximises the ELBO in its block, so the ELBO never
-decreases (tested). The ELBO includes the ego and object terms (constants here), so it is the
-quantity numpyro's Trace_ELBO estimates with :meth:`SlotsGuide.bind`. Mean-field over c is not
-exact when associations are ambiguous (the true posterior couples c_l with I_m); it reaches the
-exact log evidence when there is no ambiguity (M = 1, or each report near one slot only).
-
-Initialisation. The paper's: ``Q(z_m)`` restricted to the components whose nodes were hidden at the
-previous step *and* are hidden now (the intersection of consecutive occlusion polygons: the slot
-believes in what stayed hidden), ``Q(I_m)`` the prior, no pseudo-observation. From there the first
-Q(c) is not the mean-field update but PDA gating, report by report (:func:`initial_association`):
-mean field charges a broad slot ``tr Cov / (2 sigma^2)`` nats for a report (hundreds at sigma = 5 cm),
-so from a broad start it would hand every new report to "nothing". Then the slot blocks, then
-sweeps until the ELBO settles (:func:`solve`); the ELBO is non-decreasing from the first block update on.
+Every coordinate update is closed form given two stated approximations of the visibility, the
+model's only non-conjugate part (A1: a report's visibility is read at the report; A2: a missed
+detection's at each component's node, or A2': averaged over the component), which the visibility
+protocol answers (:meth:`~navsds.models.visibility.Visibility.detection_probability`: an indicator or
+a probability). :func:`solve` starts as the paper does and sweeps until the ELBO settles; the ELBO
+never decreases. The family, the updates and the start: ``docs/models/occlusion.rst``, "Inference
+over the slots".
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -65,15 +22,10 @@ import numpyro
 import numpyro.distributions as dist
 from jax.scipy.special import xlogy
 
-from navsds.models.association import (
-    SlotComponents,
-    SlotPrior,
-    box_halfplanes,
-    gaussian_sum,
-    pad_halfplanes,
-)
+from navsds.models.association import SlotPrior
 from navsds.models.scene import SceneModel, StepInputs
-from navsds.models.visibility import Polygons, points_inside_halfplanes, polygon_halfplanes
+from navsds.models.submodel import submodel_scope
+from navsds.models.visibility import Visibility
 from navsds.numerics.constants import IMPOSSIBLE, LOG_2PI
 from navsds.numerics.quadrature import gauss_hermite
 from navsds.numerics.small_linalg import chol2, inv2
@@ -86,11 +38,12 @@ class StepTerms(NamedTuple):
     Attributes:
         log_exists: [M, 2] log p(I_m = 0), log p(I_m = 1).
         nodes: [M, K, D] component means x_mk. log_w: [M, K] log weights. comp_cov: [M, D, D] R_m.
-        node_visible: [M, K] the visibility of component k: bool v(H x_mk) (A2), or with
-            ``visibility_points`` n > 1 float f_mk, the Gauss-Hermite average of v over the component (A2').
+        node_visible: [M, K] the visibility of component k: bool v(H x_mk) (A2), or float f_mk, the
+            detection probability at the node (a probabilistic visibility) or, with ``visibility_points``
+            n > 1, its Gauss-Hermite average over the component (A2').
         node_stayed_hidden: [M, K] bool, hidden now and at the previous step (the initialisation).
         obs: [L, 2] reports y_l.
-        detect: [L] float a_l: flagged and the report is visible (A1).
+        detect: [L] float a_l: flagged, times the report's detection probability (A1).
         miss: [L] float 1 - f_l.
         detect_gain: [L] log p_d - log(p_fa kappa(y_l)) - log(2 pi sigma^2).
         baseline: [L] log-likelihood of slot l under "nothing detectable": flagged, a false alarm
@@ -98,7 +51,7 @@ class StepTerms(NamedTuple):
         miss_gain: scalar log(1 - p_d) - log(1 - p_fa).
         obs_var: scalar sigma^2 (m^2).
         constant: scalar log density of the ego and object sites.
-        polygons: the step's occlusion polygons [N].
+        field: the step's visibility field (the next step's initialisation reads it).
     """
 
     log_exists: jax.Array
@@ -115,7 +68,7 @@ class StepTerms(NamedTuple):
     miss_gain: jax.Array
     obs_var: jax.Array
     constant: jax.Array
-    polygons: Polygons
+    field: Any
 
 
 class SlotsQState(NamedTuple):
@@ -159,35 +112,26 @@ def _log_pair(logit: jax.Array) -> jax.Array:
     return jnp.stack([-jax.nn.softplus(logit), -jax.nn.softplus(-logit)], -1)
 
 
-def step_terms(
-    model: SceneModel, inputs: StepInputs, prior: SlotPrior, prev_polygons: Polygons | None = None
-) -> StepTerms:
-    """The :class:`StepTerms` of ``inputs`` under ``prior``; ``prev_polygons`` (the previous step's
-    occlusion polygons, default this step's) sets the initialisation."""
+def step_terms(model: SceneModel, inputs: StepInputs, prior: SlotPrior, prev_field: Any = None) -> StepTerms:
+    """The :class:`StepTerms` of ``inputs`` under ``prior``; ``prev_field`` (the previous step's
+    visibility field, default this step's) sets the initialisation."""
     slots, pda = model.pedestrians, model.pedestrians.association
-    polygons = model.polygons(inputs)
-    nodes, log_w, comp_cov = gaussian_sum(prior.mean, prior.cov, slots.points_per_axis, slots.spread)
-    m, k = nodes.shape[:2]
-    n = inputs.boxes.shape[0]
-    # one pass of every point (nodes, reports) against every region (this step's polygons, the
-    # previous step's, the boxes): the same tests as points_hidden / points_in_boxes
-    points = jnp.concatenate([nodes[..., :2].reshape(-1, 2), inputs.obs])
-    now = polygon_halfplanes(polygons)
-    regions = [
-        now,
-        now if prev_polygons is None else polygon_halfplanes(prev_polygons),
-        pad_halfplanes(box_halfplanes(inputs.boxes, inputs.box_observed), now.shape[1]),
-    ]
-    inside = points_inside_halfplanes(points, jnp.concatenate(regions)).reshape(3, n, -1).any(1)  # [3, P]
-    hidden_now = inside[0, : m * k].reshape(m, k)
-    hidden_prev = inside[1, : m * k].reshape(m, k)
-    visible = ~hidden_now
+    vis = slots.visibility
+    field = model.visibility_field(inputs)
+    comps = slots.components(prior, inputs.boxes, inputs.box_observed)
+    m, k = comps.log_w.shape
+    # every node and report against this step's field in one query, the nodes against the previous one's
+    points = jnp.concatenate([comps.nodes[..., :2].reshape(-1, 2), inputs.obs])
+    detect = vis.detection_probability(field, points)
+    hidden_now = vis.hidden(field, points)[: m * k].reshape(m, k)
+    hidden_prev = hidden_now if prev_field is None else vis.hidden(prev_field, points[: m * k]).reshape(m, k)
+    visible = detect[: m * k].reshape(m, k)
     if slots.visibility_points > 1:
-        visible = _visible_fraction(nodes[..., :2], comp_cov[:, :2, :2], now, slots.visibility_points)
-    comps = SlotComponents(nodes, slots.component_weights(log_w, inside[2, : m * k].reshape(m, k)), comp_cov)
+        visible = _visible_fraction(
+            vis, field, comps.nodes[..., :2], comps.comp_cov[:, :2, :2], slots.visibility_points
+        )
     dtype = inputs.obs.dtype
     flag = jnp.asarray(inputs.flag, dtype)
-    obs_visible = ~inside[0, m * k :]
     var = pda.obs_std**2
     log_clutter = pda.clutter_log_density(inputs.obs, inputs.ego)
     pad = dist.Normal(pda.padding, pda.obs_std).log_prob(inputs.obs).sum(-1)
@@ -201,29 +145,31 @@ def step_terms(
         node_visible=visible,
         node_stayed_hidden=hidden_now & hidden_prev,
         obs=inputs.obs,
-        detect=flag * obs_visible.astype(dtype),
+        detect=flag * detect[m * k :].astype(dtype),
         miss=1.0 - flag,
         detect_gain=detect_gain,
         baseline=baseline,
         miss_gain=jnp.asarray(np.log1p(-pda.p_detect) - np.log1p(-pda.p_false), dtype),
         obs_var=jnp.asarray(var, dtype),
         constant=model.constant_log_density(inputs),
-        polygons=polygons,
+        field=field,
     )
 
 
-def _visible_fraction(nodes: jax.Array, comp_cov: jax.Array, planes: jax.Array, points_per_axis: int) -> jax.Array:
-    """[M, K] the share of each component ``N(nodes [M, K, 2], comp_cov [M, 2, 2])`` that the occlusion
-    ``planes`` [N, E, 3] leave visible, by an ``points_per_axis``^2 Gauss-Hermite rule of the component
-    itself (A2'): the visibility of a component whose nodes straddle a shadow's edge, which A2 reads
-    at its centre only. A singular ``comp_cov`` (spread = 1) puts every point on the node: A2."""
+def _visible_fraction(
+    vis: Visibility, field: Any, nodes: jax.Array, comp_cov: jax.Array, points_per_axis: int
+) -> jax.Array:
+    """[M, K] the share of each component ``N(nodes [M, K, 2], comp_cov [M, 2, 2])`` the ego would detect,
+    by a ``points_per_axis``^2 Gauss-Hermite rule of the component itself (A2'): the visibility of a
+    component whose nodes straddle a shadow's edge, which A2 reads at its centre only. A singular
+    ``comp_cov`` (spread = 1) puts every point on the node: A2."""
     xi, log_w = gauss_hermite(points_per_axis)
     chol = chol2(comp_cov + 1e-12 * jnp.eye(2, dtype=comp_cov.dtype))  # [M, 2, 2]
     offsets = jnp.sum(chol[:, None, :, :] * jnp.asarray(xi, nodes.dtype)[None, :, None, :], -1)  # [M, J, 2]
     points = nodes[:, :, None, :] + offsets[:, None, :, :]  # [M, K, J, 2]
     m, k, j = points.shape[:3]
-    hidden = points_inside_halfplanes(points.reshape(-1, 2), planes).any(0).reshape(m, k, j)
-    return jnp.sum(jnp.exp(jnp.asarray(log_w, nodes.dtype)) * (~hidden), -1)
+    detected = vis.detection_probability(field, points.reshape(-1, 2)).reshape(m, k, j)
+    return jnp.sum(jnp.exp(jnp.asarray(log_w, nodes.dtype)) * detected, -1)
 
 
 def _log_miss_factor(visible: jax.Array, beta: jax.Array) -> jax.Array:
@@ -495,8 +441,8 @@ class SlotsGuide:
 
     model: SceneModel
 
-    def terms(self, inputs: StepInputs, prior: SlotPrior, prev_polygons: Polygons | None = None) -> StepTerms:
-        return step_terms(self.model, inputs, prior, prev_polygons)
+    def terms(self, inputs: StepInputs, prior: SlotPrior, prev_field: Any = None) -> StepTerms:
+        return step_terms(self.model, inputs, prior, prev_field)
 
     def init(self, rng_key: jax.Array, inputs: StepInputs, prior: SlotPrior, observed: bool = True) -> SlotsQState:
         """The paper's start, then Q(c) from :func:`initial_association` and the slot blocks: the
@@ -536,28 +482,30 @@ class SlotsGuide:
             raise ValueError("SlotPrior has a non-finite mean or covariance")
 
     def bind(self, state: SlotsQState):
-        """A numpyro guide sampling the model's latent sites from ``state``: ``slots/exists_m``,
-        ``slots/component_m``, ``slots/state_m`` (spread < 1) and ``pda/assoc``."""
-        slots = self.model.pedestrians
+        """A numpyro guide sampling the model's latent sites from ``state``, under the model's scopes:
+        ``{scene}/{slots}/exists_m``, ``component_m``, ``state_m`` (spread < 1) and ``{pda}/assoc``.
+        (A probabilistic visibility's ``visible_m`` sites are left to enumeration.)"""
+        model = self.model
+        slots = model.pedestrians
 
         def guide(inputs: StepInputs, prior: SlotPrior, observed: bool = True) -> None:
             terms = self.terms(inputs, prior)
             post = posterior(terms, state)
             m = terms.nodes.shape[0]
-            for j in range(m):
-                i = numpyro.sample(f"{slots.name}/exists_{j}", dist.Bernoulli(logits=state.logit_exists[j]))
-                on = jnp.asarray(i, bool)
-                z = numpyro.sample(
-                    f"{slots.name}/component_{j}",
-                    dist.Categorical(logits=jnp.where(on, state.log_q_comp[j], terms.log_w[j])),
-                )
-                if slots.spread < 1.0:
-                    loc = jnp.where(on, post.comp_mean[j, z, :2], terms.nodes[j, z, :2])
-                    cov = jnp.where(on, post.comp_cov[j, :2, :2], terms.comp_cov[j, :2, :2])
-                    numpyro.sample(f"{slots.name}/state_{j}", dist.MultivariateNormal(loc, covariance_matrix=cov))
-            pda = slots.association
-            if m > 1:  # the model has no association site for a single slot
-                with numpyro.plate(f"{pda.name}/slots", terms.obs.shape[0], dim=-1):
-                    numpyro.sample(f"{pda.name}/assoc", dist.Categorical(logits=state.log_q_assoc))
+            with submodel_scope(model.name), submodel_scope(slots.name):
+                for j in range(m):
+                    i = numpyro.sample(f"exists_{j}", dist.Bernoulli(logits=state.logit_exists[j]))
+                    on = jnp.asarray(i, bool)
+                    z = numpyro.sample(
+                        f"component_{j}", dist.Categorical(logits=jnp.where(on, state.log_q_comp[j], terms.log_w[j]))
+                    )
+                    if slots.spread < 1.0:
+                        loc = jnp.where(on, post.comp_mean[j, z, :2], terms.nodes[j, z, :2])
+                        cov = jnp.where(on, post.comp_cov[j, :2, :2], terms.comp_cov[j, :2, :2])
+                        numpyro.sample(f"state_{j}", dist.MultivariateNormal(loc, covariance_matrix=cov))
+                if m > 1:  # the model has no association site for a single slot
+                    with submodel_scope(slots.association.name):
+                        with numpyro.plate("observation_slots", terms.obs.shape[0], dim=-1):
+                            numpyro.sample("assoc", dist.Categorical(logits=state.log_q_assoc))
 
         return guide

@@ -27,6 +27,7 @@ import numpyro.distributions as dist
 
 from navsds.inference.filtering import FilterOutput, backward_smooth, forward_filter, separable_transition
 from navsds.models.pedestrian import PedestrianInputs, SinglePedestrian
+from navsds.models.submodel import submodel_scope
 
 
 class PedestrianQState(NamedTuple):
@@ -176,12 +177,13 @@ class PedestrianGuide:
                 return jnp.concatenate([betas, last[None]])
 
             betas = jax.vmap(backward)(state.potentials)  # [2, T, G]
-            i = numpyro.sample(f"{model.name}/exists", dist.Bernoulli(probs=jnp.exp(state.log_q_exists[1])))
-            i = jnp.asarray(i, jnp.int32)
-            phi, beta = state.potentials[i], betas[i]
-            cell = None
-            for t in range(t_count):
-                base = log_prior if cell is None else log_k[cell]
-                cell = numpyro.sample(f"{model.name}/cell_{t}", dist.Categorical(logits=base + phi[t] + beta[t]))
+            with submodel_scope(model.name):
+                i = numpyro.sample("exists", dist.Bernoulli(probs=jnp.exp(state.log_q_exists[1])))
+                i = jnp.asarray(i, jnp.int32)
+                phi, beta = state.potentials[i], betas[i]
+                cell = None
+                for t in range(t_count):
+                    base = log_prior if cell is None else log_k[cell]
+                    cell = numpyro.sample(f"cell_{t}", dist.Categorical(logits=base + phi[t] + beta[t]))
 
         return guide

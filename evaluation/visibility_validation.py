@@ -1,18 +1,13 @@
-"""Occlusion checks on real data, as library functions returning data (the CLI only formats them).
+"""A visibility model checked on real data, as library functions returning data (the CLI formats them).
 
-- :func:`av2_box_visibility` / :func:`validate_av2`: for every annotated vehicle and pedestrian box of
-  an Argoverse 2 sensor log within ``max_range`` of the ego, whether :class:`OcclusionPolygons` says the
-  box is hidden from the ego by the other boxes, against the lidar label ``num_interior_pts == 0``
-  (annotated, but not one lidar return inside). "Positive" means hidden. A box is predicted hidden when
-  its centre and its four corners are all hidden (``criterion="all"``), or its centre alone
-  (``"centre"``). Occluders are the other boxes of ``occluder_categories`` (default: vehicles).
-- :func:`scan_womd`: for a WOMD (or any) scene with an ego, which pedestrians the ego's view loses to
-  which vehicles at each step, and those hidden at the current step that become visible later.
+- :func:`validate_av2`: for every annotated vehicle and pedestrian box of an Argoverse 2 sensor log
+  within ``max_range`` of the ego, whether the visibility model (:class:`OcclusionPolygons` by
+  default, or any :class:`~navsds.models.visibility.Visibility`) says the box is hidden by the other
+  boxes, against the lidar label ``num_interior_pts == 0``. "Positive" means hidden; a box is predicted
+  hidden when its centre and its four corners are all hidden (``criterion="all"``) or its centre alone.
+- :func:`scan_scene` / :func:`scan_womd`: which pedestrians the ego's view loses to which vehicles.
 
-Known limits of the 2-D model (they show in the confusion matrix): the lidar sits ~2 m up and sees
-over cars to tall objects (2-D says hidden, lidar sees: false positives); close to the car the lidar
-has a blind ring and far away returns thin out (lidar sees nothing, geometry says visible: false
-negatives); annotation boxes are amodal, so a box can be labelled through a sparse occluder.
+The known limits of a 2-D model against lidar: ``docs/models/visibility.rst``, "Checked against lidar".
 """
 
 from __future__ import annotations
@@ -29,13 +24,8 @@ import numpy as np
 
 from navsds.datasets.sources import iter_scenes
 from navsds.datasets.types import Scene
-from navsds.models.visibility import (
-    BoxOccluders,
-    OcclusionPolygons,
-    box_corners,
-    boxes_from_tracks,
-    points_in_polygons,
-)
+from navsds.models.sensor import scene_boxes
+from navsds.models.visibility import OcclusionPolygons, Visibility, box_corners
 
 Criterion = Literal["all", "centre"]
 
@@ -52,7 +42,7 @@ class BoxVisibility:
         agent: [n] int, track index.
         category: [n] str, model category of the box.
         distance: [n] metres from the ego to the box centre.
-        predicted_hidden: [n] bool, hidden according to the occlusion polygons.
+        predicted_hidden: [n] bool, hidden according to the visibility model.
         label_hidden: [n] bool, ``num_interior_pts == 0``.
     """
 
@@ -79,33 +69,30 @@ def confusion(predicted: np.ndarray, label: np.ndarray) -> dict[str, float | int
             "balanced_accuracy": 0.5 * (tpr + tnr), "n_boxes": n}
 
 
-def _hidden_points(ego: jax.Array, boxes: jax.Array, occluder: jax.Array, points: jax.Array, owner: jax.Array,
-                   reach: float) -> jax.Array:
+def _hidden_points(visibility: Visibility, ego: jax.Array, boxes: jax.Array, occluder: jax.Array,
+                   points: jax.Array, owner: jax.Array) -> jax.Array:
     """[T, P] bool, one step at a time (lax.map: the [P, K, 5] edge tests of a whole log at once would
     not fit in memory). ego [T, 2], boxes [T, K, 5], occluder [T, K], points [T, P, 2], owner [P]."""
-    model = OcclusionPolygons(reach)
 
     def one(xs):
         e, b, v, p = xs
-        return model.hidden(e, BoxOccluders(b, v), p, owner)
+        return visibility.hidden(visibility.field(e, visibility.occluders(b, v)), p, owner)
 
     return jax.lax.map(one, (ego, boxes, occluder, points))
 
 
-_hidden_points_jit = jax.jit(_hidden_points, static_argnames="reach")
+_hidden_points_jit = jax.jit(_hidden_points, static_argnums=0)
 
 
-def scene_boxes(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
-    """(boxes [A, T, 5], has_box [A, T] bool: valid with positive length and width)."""
-    t = scene.tracks
-    boxes = boxes_from_tracks(t.positions, t.headings, t.extents)
-    return boxes, t.valid & (t.extents[..., 0] > 0) & (t.extents[..., 1] > 0)
+def _default(visibility: Visibility | None) -> Visibility:
+    return OcclusionPolygons() if visibility is None else visibility
 
 
-def box_hidden(scene: Scene, reach: float = 20.0, occluder_categories: Sequence[str] = ("vehicle",),
+def box_hidden(scene: Scene, visibility: Visibility | None = None, occluder_categories: Sequence[str] = ("vehicle",),
                criterion: Criterion = "all") -> np.ndarray:
     """[A, T] bool: every agent's box hidden from the ego by the other agents' boxes (of
-    ``occluder_categories``) at each step. Needs an ego track.
+    ``occluder_categories``) at each step, under ``visibility`` (default ``OcclusionPolygons()``).
+    Needs an ego track.
 
     Raises:
         ValueError: no ego, or an unknown ``criterion``.
@@ -126,17 +113,19 @@ def box_hidden(scene: Scene, reach: float = 20.0, occluder_categories: Sequence[
     per_box = points.shape[2]
     points_t = np.transpose(points, (1, 0, 2, 3)).reshape(t, a * per_box, 2)
     owner = np.repeat(np.arange(a), per_box)
-    hidden = _hidden_points_jit(jnp.asarray(tracks.positions[tracks.ego_index]), jnp.asarray(boxes.transpose(1, 0, 2)),
-                                jnp.asarray(occluder.T), jnp.asarray(points_t), jnp.asarray(owner), reach=float(reach))
+    hidden = _hidden_points_jit(_default(visibility), jnp.asarray(tracks.positions[tracks.ego_index]),
+                                jnp.asarray(boxes.transpose(1, 0, 2)), jnp.asarray(occluder.T), jnp.asarray(points_t),
+                                jnp.asarray(owner))
     hidden = np.asarray(hidden).reshape(t, a, per_box).all(axis=2).T
     return hidden & tracks.valid
 
 
-def av2_box_visibility(scene: Scene, reach: float = 20.0, max_range: float = 100.0,
+def av2_box_visibility(scene: Scene, visibility: Visibility | None = None, max_range: float = 100.0,
                        target_categories: Sequence[str] = ("vehicle", "pedestrian"),
                        occluder_categories: Sequence[str] = ("vehicle",), criterion: Criterion = "all",
                        ) -> BoxVisibility:
-    """Predicted and lidar-labelled visibility of every target box within ``max_range`` metres.
+    """Predicted (``visibility``, default ``OcclusionPolygons()``) and lidar-labelled visibility of every
+    target box within ``max_range`` metres.
 
     Raises:
         ValueError: the scene has no ``num_interior_pts`` (not an AV2 sensor log) or no ego.
@@ -147,7 +136,7 @@ def av2_box_visibility(scene: Scene, reach: float = 20.0, max_range: float = 100
         )
     tracks = scene.tracks
     points = np.asarray(scene.extras["num_interior_pts"])
-    hidden = box_hidden(scene, reach, occluder_categories, criterion)
+    hidden = box_hidden(scene, visibility, occluder_categories, criterion)
     distance = np.linalg.norm(tracks.positions - tracks.positions[tracks.ego_index][None], axis=-1)
     _, has_box = scene_boxes(scene)
     keep = (has_box & (points >= 0) & (distance <= max_range)
@@ -158,26 +147,31 @@ def av2_box_visibility(scene: Scene, reach: float = 20.0, max_range: float = 100
                          predicted_hidden=hidden[agent, step], label_hidden=points[agent, step] == 0)
 
 
-def validate_av2(scenes: Iterable[Scene], reach: float = 20.0, max_range: float = 100.0,
+def validate_av2(scenes: Iterable[Scene], visibility: Visibility | None = None, max_range: float = 100.0,
                  criterion: Criterion = "all", occluder_categories: Sequence[str] = ("vehicle",),
                  range_bins: Sequence[float] = RANGE_BINS) -> dict:
-    """The confusion matrix over every scene's boxes, and the same per range bin and per category.
+    """The confusion matrix over every scene's boxes under ``visibility`` (default
+    ``OcclusionPolygons()``), and the same per range bin and per category.
 
-    Returns a dict with ``tp, fp, tn, fn, accuracy, balanced_accuracy, n_boxes`` (all boxes), ``reach``,
+    Returns a dict with ``tp, fp, tn, fn, accuracy, balanced_accuracy, n_boxes`` (all boxes),
+    ``visibility`` (the model's repr), ``reach`` (the polygons' reach, None for a model without one),
     ``max_range``, ``criterion``, ``by_range`` (a list of ``{"min", "max", **confusion}``) and
     ``by_category`` (``{category: confusion}``).
 
     Raises:
         ValueError: no scene, or a scene that is not an AV2 sensor log.
     """
-    rows = [av2_box_visibility(s, reach, max_range, criterion=criterion, occluder_categories=occluder_categories)
+    visibility = _default(visibility)
+    rows = [av2_box_visibility(s, visibility, max_range, criterion=criterion, occluder_categories=occluder_categories)
             for s in scenes]
     if not rows:
         raise ValueError("no scene to validate")
     cat = {f: np.concatenate([getattr(r, f) for r in rows]) for f in
            ("category", "distance", "predicted_hidden", "label_hidden")}
     out: dict = confusion(cat["predicted_hidden"], cat["label_hidden"])
-    out.update(reach=float(reach), max_range=float(max_range), criterion=criterion)
+    reach = getattr(visibility, "reach", None)
+    out.update(visibility=repr(visibility), reach=None if reach is None else float(reach), max_range=float(max_range),
+               criterion=criterion)
     by_range = []
     for lo, hi in itertools.pairwise(range_bins):
         if lo >= max_range:
@@ -211,8 +205,8 @@ class OcclusionScan:
         current_index: the step counted as "now" (the source's current step, else 0).
         pedestrian_ids: [M] str track ids.
         vehicle_ids: [N] str track ids (the ego excluded).
-        hidden: [M, T] bool, valid and inside some vehicle's occlusion polygon (centre).
-        hidden_by: [T, M, N] bool, inside vehicle n's polygon.
+        hidden: [M, T] bool, valid and hidden (its centre) by some vehicle.
+        hidden_by: [T, M, N] bool, hidden by vehicle n (with no other vehicle as an occluder).
         reappearing: [M] bool, hidden at the current step and valid and visible at a later step.
     """
 
@@ -238,8 +232,9 @@ class OcclusionScan:
                 "hidden_now_visible_later": int(self.reappearing.sum()), "cases": cases}
 
 
-def scan_scene(scene: Scene, reach: float = 20.0) -> OcclusionScan:
-    """The occlusion scan of one scene (see :class:`OcclusionScan`).
+def scan_scene(scene: Scene, visibility: Visibility | None = None) -> OcclusionScan:
+    """The occlusion scan of one scene (see :class:`OcclusionScan`) under ``visibility`` (default
+    ``OcclusionPolygons()``).
 
     Raises:
         ValueError: the scene has no ego track.
@@ -249,16 +244,9 @@ def scan_scene(scene: Scene, reach: float = 20.0) -> OcclusionScan:
         raise ValueError(f"scene {scene.id!r} ({scene.source}) has no ego track")
     ego, veh, ped = tracks.roles()
     boxes, has_box = scene_boxes(scene)
-    model = OcclusionPolygons(reach)
-
-    def inside(xs):
-        e, b, v, p = xs
-        return points_in_polygons(model.polygons(e, BoxOccluders(b, v)), p)
-
-    hidden_by = jax.jit(lambda *xs: jax.lax.map(inside, xs))(
-        jnp.asarray(tracks.positions[ego]), jnp.asarray(boxes[veh].transpose(1, 0, 2)),
-        jnp.asarray(has_box[veh].T), jnp.asarray(tracks.positions[ped].transpose(1, 0, 2)),
-    )
+    hidden_by = _hidden_by_jit(_default(visibility), jnp.asarray(tracks.positions[ego]),
+                               jnp.asarray(boxes[veh].transpose(1, 0, 2)), jnp.asarray(has_box[veh].T),
+                               jnp.asarray(tracks.positions[ped].transpose(1, 0, 2)))
     hidden_by = np.asarray(hidden_by) & tracks.valid[ped].T[:, :, None] & tracks.valid[ego][:, None, None]
     hidden = hidden_by.any(axis=2).T  # [M, T]
     current = scene.current_index if scene.current_index is not None else 0
@@ -267,6 +255,26 @@ def scan_scene(scene: Scene, reach: float = 20.0) -> OcclusionScan:
     return OcclusionScan(scene.id, current, tracks.ids[ped], tracks.ids[veh], hidden, hidden_by, reappearing)
 
 
-def scan_womd(path: str | os.PathLike[str], reach: float = 20.0) -> list[OcclusionScan]:
+def _hidden_by(visibility: Visibility, ego: jax.Array, boxes: jax.Array, valid: jax.Array,
+               points: jax.Array) -> jax.Array:
+    """[T, P, K] bool: point p hidden by occluder k alone, each step in turn (ego [T, 2], boxes
+    [T, K, 5], valid [T, K], points [T, P, 2])."""
+
+    def one(xs):
+        e, b, v, p = xs
+        alone = v[None, :] & jnp.eye(v.shape[0], dtype=bool)  # [K, K]: occluder k and no other
+
+        def by(mask: jax.Array) -> jax.Array:
+            return visibility.hidden(visibility.field(e, visibility.occluders(b, mask)), p)
+
+        return jax.vmap(by, out_axes=1)(alone)
+
+    return jax.lax.map(one, (ego, boxes, valid, points))
+
+
+_hidden_by_jit = jax.jit(_hidden_by, static_argnums=0)
+
+
+def scan_womd(path: str | os.PathLike[str], visibility: Visibility | None = None) -> list[OcclusionScan]:
     """:func:`scan_scene` of every scene under ``path``."""
-    return [scan_scene(s, reach) for s in iter_scenes(path)]
+    return [scan_scene(s, visibility) for s in iter_scenes(path)]

@@ -7,7 +7,7 @@ import pytest
 
 from navsds.inference.cavi import CAVI
 from navsds.inference.filtering import PedestrianFilter
-from navsds.inference.guides.pedestrian import PedestrianGuide
+from navsds.inference.guides.single_pedestrian import PedestrianGuide
 from tests.models.test_pedestrian import enumerated_log_joint, tiny_case
 
 
