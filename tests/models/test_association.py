@@ -22,13 +22,13 @@ from navsds.models.association import (
     SlotPrior,
     box_halfplanes,
     gaussian_sum,
-    pad_halfplanes,
     points_in_boxes,
     polygon_slot_gaussians,
 )
-from navsds.models.scene import SceneModel, StepInputs
+from navsds.models.scene import EgoMotion, ObservedObjects, SceneModel, StepInputs
 from navsds.models.visibility import (
     BOUNDARY_TOLERANCE,
+    box_corners_numpy,
     occlusion_polygons,
     points_hidden,
     points_inside_halfplanes,
@@ -57,7 +57,7 @@ def tiny_case(num_slots, flag, obs, spread=1.0, points_per_axis=2, dynamics=None
         prior_exists=0.4,
         visibility_points=visibility_points,
     )
-    model = SceneModel(slots, num_objects=1, ego_std=0.5, object_std=0.2)
+    model = SceneModel(slots, num_objects=1, ego=EgoMotion(std=0.5), objects=ObservedObjects(std=0.2))
     ego = jnp.asarray(EGO)
     inputs = StepInputs(
         ego - jnp.array([0.8, 0.0]),
@@ -82,7 +82,7 @@ def _geometry(model, inputs, prior):
     jitted: one compile beats eager dispatch of every op."""
     comps = model.pedestrians.components(prior, inputs.boxes, inputs.box_observed)
     pos = comps.nodes[..., :2]
-    visible = ~points_hidden(model.polygons(inputs), pos.reshape(-1, 2)).reshape(pos.shape[:2])
+    visible = ~points_hidden(model.visibility_field(inputs), pos.reshape(-1, 2)).reshape(pos.shape[:2])
     return pos, comps.log_w, visible, model.constant_log_density(inputs)
 
 
@@ -133,7 +133,7 @@ CASES = [
 @pytest.mark.parametrize(("num_slots", "flag", "obs"), CASES)
 def test_enumeration_is_the_brute_force_sum(num_slots, flag, obs):
     model, inputs, prior = tiny_case(num_slots, flag, obs)
-    visible = ~np.asarray(points_hidden(model.polygons(inputs), jnp.asarray(SLOT_MEANS)))
+    visible = ~np.asarray(points_hidden(model.visibility_field(inputs), jnp.asarray(SLOT_MEANS)))
     assert visible.tolist() == [False, True, False]  # the cases mix hidden and visible slots
     want, _, _ = brute_force_log_evidence(model, inputs, prior)
     np.testing.assert_allclose(enumerated_log_evidence(model, inputs, prior), want, rtol=1e-10)
@@ -180,8 +180,8 @@ def test_sampled_reports_come_only_from_existing_visible_slots():
     model = SceneModel(
         PedestrianSlots(association=pda, slots_per_region=2, points_per_axis=2, spread=0.8),
         num_objects=1,
-        ego_std=0.5,
-        object_std=0.2,
+        ego=EgoMotion(std=0.5),
+        objects=ObservedObjects(std=0.2),
     )
     prior = prior._replace(logit_exists=jnp.zeros(2))
 
@@ -189,20 +189,20 @@ def test_sampled_reports_come_only_from_existing_visible_slots():
     def draw(key):
         trace = handlers.trace(handlers.seed(model, key)).get_trace(inputs, prior, observed=False)
         values = {name: site["value"] for name, site in trace.items() if site["type"] == "sample"}
-        polygons = occlusion_polygons(values["scene/ego"], inputs.boxes, inputs.box_observed)
-        states = jnp.stack([values[f"slots/state_{j}"] for j in range(2)])
+        polygons = occlusion_polygons(values["scene/ego/position"], inputs.boxes, inputs.box_observed)
+        states = jnp.stack([values[f"scene/slots/state_{j}"] for j in range(2)])
         return values, points_hidden(polygons, states)
 
     seen_flags = 0
     for seed in range(12):
         values, hidden = draw(jax.random.PRNGKey(seed))
-        assoc, flag, obs = (np.asarray(values[f"pda/{n}"]) for n in ("assoc", "flag", "obs"))
+        assoc, flag, obs = (np.asarray(values[f"scene/slots/pda/{n}"]) for n in ("assoc", "flag", "obs"))
         for l_slot in range(3):
             j = assoc[l_slot]
-            detectable = bool(values[f"slots/exists_{j}"]) and not bool(hidden[j])
+            detectable = bool(values[f"scene/slots/exists_{j}"]) and not bool(hidden[j])
             assert bool(flag[l_slot]) == detectable
             if detectable:
-                assert np.linalg.norm(obs[l_slot] - np.asarray(values[f"slots/state_{j}"])) < 0.5
+                assert np.linalg.norm(obs[l_slot] - np.asarray(values[f"scene/slots/state_{j}"])) < 0.5
             seen_flags += int(flag[l_slot])
     assert 0 < seen_flags < 36
 
@@ -253,6 +253,8 @@ def test_dynamics_move_the_belief_as_stated():
 
 
 def test_halfplane_tests_agree_with_the_polygon_and_box_tests():
+    # the boxes' and the polygons' half-planes against independent references (shapely), away from the
+    # edges where float rounding may decide either way
     rng = np.random.default_rng(1)
     boxes = np.column_stack(
         [rng.uniform(-20, 20, (12, 2)), rng.uniform(-np.pi, np.pi, 12), rng.uniform(2, 6, 12), rng.uniform(1, 2.5, 12)]
@@ -263,21 +265,26 @@ def test_halfplane_tests_agree_with_the_polygon_and_box_tests():
     @jax.jit
     def both(boxes, valid, points):
         polygons = occlusion_polygons(jnp.zeros(2), boxes, valid)
-        planes = jnp.concatenate([polygon_halfplanes(polygons), pad_halfplanes(box_halfplanes(boxes, valid), 5)])
-        inside = points_inside_halfplanes(points, planes)
-        fast = inside[:12].any(0), inside[12:].any(0)
-        return fast, (points_hidden(polygons, points), points_in_boxes(boxes, valid, points))
+        in_polygon = points_inside_halfplanes(points, polygon_halfplanes(polygons)).any(0)
+        in_box = points_inside_halfplanes(points, box_halfplanes(boxes, valid)).any(0)
+        return (in_polygon, in_box), (points_hidden(polygons, points), points_in_boxes(boxes, valid, points))
 
     (hidden, in_box), (want_hidden, want_in_box) = (
         tuple(np.asarray(a) for a in pair) for pair in both(jnp.asarray(boxes), jnp.asarray(valid), points)
     )
-    # away from the edges (float rounding there) the answers are the reference ones
+    pts = shapely.points(np.asarray(points))
     near = np.zeros(len(points), bool)
     for shape in shapely_polygons(np.zeros(2), boxes, valid):
         if shape is not None:
-            near |= shapely.distance(shape.exterior, shapely.points(np.asarray(points))) < BOUNDARY_TOLERANCE
+            near |= shapely.distance(shape.exterior, pts) < BOUNDARY_TOLERANCE
+    shapely_in_box = np.zeros(len(points), bool)
+    for corners in box_corners_numpy(boxes[valid]):
+        shape = shapely.Polygon(corners)
+        near |= shapely.distance(shape.exterior, pts) < BOUNDARY_TOLERANCE
+        shapely_in_box |= shapely.contains_xy(shape, np.asarray(points)[:, 0], np.asarray(points)[:, 1])
     np.testing.assert_array_equal(hidden[~near], want_hidden[~near])
     np.testing.assert_array_equal(in_box, want_in_box)
+    np.testing.assert_array_equal(in_box[~near], shapely_in_box[~near])
     assert hidden.sum() > 150 and in_box.sum() > 15
 
 

@@ -1,5 +1,7 @@
-"""The scene model: its per-step sites, the observations :func:`scene_inputs` builds from a synthetic
-scene (only pedestrians not seen at step 0 fill the slots), the polygon prior, clear input errors."""
+"""The scene model: its per-step sites under the sub-models' scopes (two models in one program do not
+collide), the episode as one program (Predictive samples whole episodes whose hidden pedestrians are
+never reported), the observations :func:`scene_inputs` builds from a synthetic scene (only pedestrians
+not seen at step 0 fill the slots), the regions' prior, clear input errors."""
 
 import jax
 import jax.numpy as jnp
@@ -7,10 +9,12 @@ import numpy as np
 import pytest
 import shapely
 from numpyro import handlers
+from numpyro.contrib.funsor import enum, log_density
+from numpyro.infer import Predictive
 
 from navsds.datasets.synthetic import generate_scene
 from navsds.models.association import PDA, ConstantVelocity, PedestrianSlots
-from navsds.models.scene import SceneModel, coast_boxes, scene_inputs
+from navsds.models.scene import EgoMotion, ObservedObjects, SceneInputs, SceneModel, coast_boxes, scene_inputs
 from navsds.models.visibility import shapely_polygons
 
 
@@ -99,19 +103,20 @@ def test_the_ego_and_object_sites_give_the_constant_term(scene0):
     def traced(step, prior):  # jitted: tracing 16 slots op by op is slow
         trace = handlers.trace(handlers.seed(model, 0)).get_trace(step, prior)
         names.extend(trace)
-        fixed = sum(trace[n]["fn"].log_prob(trace[n]["value"]) for n in ("scene/ego", "scene/objects"))
-        return fixed, trace["pda/assoc"]["value"]
+        fixed = sum(trace[n]["fn"].log_prob(trace[n]["value"]) for n in ("scene/ego/position", "scene/objects/boxes"))
+        return fixed, trace["scene/slots/pda/assoc"]["value"]
 
     fixed, assoc = traced(step, prior)
+    # every sub-model's sites nest under its name, inside the scene model's
     assert {
-        "scene/ego",
-        "scene/objects",
-        "slots/exists_0",
-        "slots/component_15",
-        "slots/state_15",
-        "pda/assoc",
-        "pda/flag",
-        "pda/obs",
+        "scene/ego/position",
+        "scene/objects/boxes",
+        "scene/slots/exists_0",
+        "scene/slots/component_15",
+        "scene/slots/state_15",
+        "scene/slots/pda/assoc",
+        "scene/slots/pda/flag",
+        "scene/slots/pda/obs",
     } <= set(names)
     assert assoc.shape == (16,)
     np.testing.assert_allclose(fixed, model.constant_log_density(step), rtol=1e-12)
@@ -139,5 +144,115 @@ def test_bad_inputs_fail_before_compiling(scene0):
         SceneModel(PedestrianSlots(association=PDA(num_obs_slots=3)), num_objects=8).check_inputs(inputs)
     with pytest.raises(ValueError, match="obs"):
         model.check_inputs(inputs._replace(obs=inputs.obs.at[3, 0, 0].set(jnp.nan)))
-    with pytest.raises(ValueError, match="dt"):
-        SceneModel(dt=0.0)
+    with pytest.raises(ValueError, match="EgoMotion.dt"):
+        EgoMotion(dt=0.0)
+    with pytest.raises(ValueError, match="ObservedObjects.std"):
+        ObservedObjects(std=0.0)
+    with pytest.raises(ValueError, match="num_objects"):
+        SceneModel(num_objects=0)
+
+
+# --------------------------------------------------------------------------------------------------
+# Scopes: two scene models in one program
+
+
+def _tiny(name, flag):
+    """One step of a one-box scene model called ``name`` (spread = 1: every latent is discrete) and its
+    inputs and t = 0 prior."""
+    slots = PedestrianSlots(association=PDA(num_obs_slots=2), slots_per_region=2, points_per_axis=2, spread=1.0)
+    model = SceneModel(slots, num_objects=1, name=name)
+    scene = generate_scene(0, 0)
+    inputs, _ = scene_inputs(scene, SceneModel(slots, num_objects=1))
+    step = inputs.step(40)._replace(flag=jnp.asarray(flag, float), obs=jnp.array([[13.0, -4.5], [0.0, 0.0]]))
+    return model, step, model.initial_prior(inputs.step(0))
+
+
+def _enumerated(program, *args):
+    return float(jax.jit(lambda *a: log_density(enum(program, first_available_dim=-2), a, {}, {})[0])(*args))
+
+
+def test_two_scene_models_in_one_program_do_not_collide():
+    (a, step_a, prior_a), (b, step_b, prior_b) = _tiny("a", [1, 0]), _tiny("b", [0, 0])
+
+    def both(step_a, prior_a, step_b, prior_b):
+        a(step_a, prior_a)
+        b(step_b, prior_b)
+
+    trace = handlers.trace(handlers.seed(both, 0)).get_trace(step_a, prior_a, step_b, prior_b)
+    sites = [name for name, site in trace.items() if site["type"] == "sample"]
+    assert {n.split("/")[0] for n in sites} == {"a", "b"} and len(sites) == len(set(sites)) == 2 * 9
+    # the discrete latents of both are summed out; independent models: the joint is the sum
+    joint = _enumerated(both, step_a, prior_a, step_b, prior_b)
+    np.testing.assert_allclose(joint, _enumerated(a, step_a, prior_a) + _enumerated(b, step_b, prior_b), rtol=1e-12)
+
+
+# --------------------------------------------------------------------------------------------------
+# The episode as one program
+
+
+def _window(inputs: SceneInputs, start: int, steps: int) -> SceneInputs:
+    """Steps ``start .. start + steps - 1`` of ``inputs`` as an episode of their own."""
+    ego_init = inputs.ego[start - 1] if start else inputs.ego_init
+    return SceneInputs(ego_init, *(a[start:start + steps] for a in inputs[1:]))
+
+
+def _episode_model():
+    # three objects, a slot each, reports only of existing visible slots (false alarms ~ never)
+    slots = PedestrianSlots(association=PDA(p_false=1e-9), slots_per_region=1, prior_exists=0.7)
+    return SceneModel(slots, num_objects=3)
+
+
+def test_predictive_samples_whole_episodes_whose_hidden_pedestrians_are_never_reported():
+    model = _episode_model()
+    # steps 30-37 of synthetic scene 0, as an episode of its own: the ego passes parked cars
+    inputs = _window(scene_inputs(generate_scene(0, 0), model)[0], 30, 8)
+    t_count, m, s = 8, model.num_slots, 4
+    # jitted: unrolled eagerly, every primitive of every step would be dispatched on its own
+    draws = jax.jit(lambda key: Predictive(model.episode, num_samples=s)(key, inputs, False))(jax.random.PRNGKey(0))
+    assert draws["scene/slots/exists_0"].shape == (s,)
+    assert draws["scene/t0/slots/state_0"].shape == (s, 2)  # spread < 1: the first state's site
+    assert draws["scene/t7/slots/state_2"].shape == (s, 2)  # the dynamics' transition after it
+    assert draws["scene/t7/ego/position"].shape == (s, 2)
+    assert draws["scene/t7/objects/boxes"].shape == (s, 3, 5)
+    assert draws["scene/t7/slots/pda/flag"].shape == draws["scene/t7/slots/pda/assoc"].shape == (s, m)
+    assert draws["scene/t7/slots/pda/obs"].shape == (s, m, 2)
+    # every step of every episode: which slots the sampled ego cannot see (vmapped, one compile)
+    ego = jnp.stack([draws[f"scene/t{t}/ego/position"] for t in range(t_count)], 1)  # [S, T, 2]
+    positions = jnp.stack([jnp.stack([draws[f"scene/t{t}/slots/state_{j}"] for j in range(m)], 1)
+                           for t in range(t_count)], 1)  # [S, T, M, 2]
+    vis = model.visibility
+
+    def hidden_at(e, boxes, observed, p):
+        return vis.hidden(vis.field(e, vis.occluders(boxes, observed)), p)
+
+    over_steps = jax.vmap(hidden_at, in_axes=(0, 0, 0, 0))
+    hidden = np.asarray(jax.jit(jax.vmap(over_steps, in_axes=(0, None, None, 0)))(
+        ego, inputs.boxes, inputs.box_observed, positions))  # [S, T, M]
+    exists = np.stack([np.asarray(draws[f"scene/slots/exists_{j}"]) > 0 for j in range(m)], 1)  # [S, M]
+    flag = np.stack([np.asarray(draws[f"scene/t{t}/slots/pda/flag"]) > 0 for t in range(t_count)], 1)  # [S, T, L]
+    assoc = np.stack([np.asarray(draws[f"scene/t{t}/slots/pda/assoc"]) for t in range(t_count)], 1)
+    obs = np.stack([np.asarray(draws[f"scene/t{t}/slots/pda/obs"]) for t in range(t_count)], 1)
+    i, t, l_slot = np.nonzero(flag)
+    j = assoc[i, t, l_slot]
+    assert exists[i, j].all() and not hidden[i, t, j].any()  # a report is an existing, visible pedestrian
+    np.testing.assert_allclose(obs[i, t, l_slot], np.asarray(positions)[i, t, j], atol=0.5)
+    reported, hidden_existing = len(i), int((exists[:, None, :] & hidden).sum())
+    assert reported > 5 and hidden_existing > 5  # both happen: the check is not vacuous
+    # the ego follows its actions
+    step = np.diff(np.concatenate([np.broadcast_to(inputs.ego_init, (s, 1, 2)), ego], 1), axis=1)
+    np.testing.assert_allclose(step.mean(0), np.asarray(inputs.ego_actions) * model.ego.dt, atol=4 * 0.05)
+
+
+def test_the_episode_is_one_program_whose_sites_nest_by_step():
+    model = _episode_model()
+    inputs = _window(scene_inputs(generate_scene(0, 0), model)[0], 0, 3)
+    trace = handlers.trace(handlers.seed(model.episode, 0)).get_trace(inputs)
+    sample = {name for name, site in trace.items() if site["type"] == "sample"}
+    existence = {f"scene/slots/exists_{j}" for j in range(3)}
+    first = {f"scene/t0/slots/{site}_{j}" for site in ("component", "state") for j in range(3)}
+    later = {f"scene/t{t}/slots/state_{j}" for t in (1, 2) for j in range(3)}
+    per_step = {f"scene/t{t}/{site}" for t in range(3) for site in
+                ("ego/position", "objects/boxes", "slots/pda/assoc", "slots/pda/flag", "slots/pda/obs")}
+    assert sample == existence | first | later | per_step
+    # conditioned on the data: the observations are observed, existence once per episode
+    assert all(trace[n]["is_observed"] for n in per_step if not n.endswith("assoc"))

@@ -1,4 +1,5 @@
-"""The sensor sub-model: slots hold exactly the visible pedestrians, hidden ones are not observed."""
+"""The sensor sub-model: slots hold exactly the visible pedestrians, hidden ones are not observed, under
+whichever visibility model it is given."""
 
 import jax
 import jax.numpy as jnp
@@ -8,7 +9,7 @@ from numpyro import handlers
 
 from navsds.datasets.synthetic import generate_scene
 from navsds.models.sensor import Sensor, sensor_inputs
-from navsds.models.visibility import shapely_hidden
+from navsds.models.visibility import LineOfSight, line_of_sight_hidden, shapely_hidden
 
 
 @pytest.fixture(scope="module")
@@ -76,3 +77,16 @@ def test_bad_sensor_parameters_fail_with_the_name():
         Sensor(num_slots=0)
     with pytest.raises(ValueError, match="p_detect"):
         Sensor(p_detect=1.0)
+
+
+def test_with_line_of_sight_the_sensor_hides_what_eq2_hides(scene_and_obs):
+    _, inputs, polygon_obs = scene_and_obs
+    los = LineOfSight()
+    obs = jax.jit(Sensor(visibility=los, num_slots=4).observe)(inputs)
+    for t in (0, 45, 90):
+        field = los.field(inputs.ego[t], los.occluders(inputs.boxes[:, t], inputs.box_valid[:, t]))
+        hidden = line_of_sight_hidden(field.ego, field.corners, field.inside, field.valid, inputs.pedestrians[:, t])
+        np.testing.assert_array_equal(obs.pedestrian_visible[:, t], np.asarray(inputs.pedestrian_valid[:, t]) & ~hidden)
+    # eq. 2 hides a half-plane per occluder, the polygons a bounded shadow within it: fewer are seen
+    visible, polygon_visible = np.asarray(obs.pedestrian_visible), np.asarray(polygon_obs.pedestrian_visible)
+    assert not (visible & ~polygon_visible).any() and polygon_visible.sum() > visible.sum()
