@@ -144,9 +144,9 @@ def test_bad_inputs_fail_before_compiling(scene0):
         SceneModel(PedestrianSlots(association=PDA(num_obs_slots=3)), num_objects=8).check_inputs(inputs)
     with pytest.raises(ValueError, match="obs"):
         model.check_inputs(inputs._replace(obs=inputs.obs.at[3, 0, 0].set(jnp.nan)))
-    with pytest.raises(ValueError, match="EgoMotion.dt"):
+    with pytest.raises(ValueError, match=r"EgoMotion\.dt"):
         EgoMotion(dt=0.0)
-    with pytest.raises(ValueError, match="ObservedObjects.std"):
+    with pytest.raises(ValueError, match=r"ObservedObjects\.std"):
         ObservedObjects(std=0.0)
     with pytest.raises(ValueError, match="num_objects"):
         SceneModel(num_objects=0)
