@@ -1,16 +1,24 @@
 """Online slot filtering on scenes with known truth: existence falls where a hidden region is revealed
 empty, a slot commits (P ~ 1, a tight belief) when a pedestrian steps out, two pedestrians appearing
-together take two slots; the scanned run is the step-by-step online loop."""
+together take two slots; the scanned run is the step-by-step online loop. As assumed-density filtering
+of the episode program: its evidence is the program's exact evidence where every step leaves a
+Gaussian, and misses it by a pinned gap where a step does not."""
+
+import itertools
+from dataclasses import dataclass, field
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+import numpyro.distributions as dist
 import pytest
+from numpyro.contrib.funsor import enum, log_density
 
 from navsds.datasets.synthetic import generate_scene
 from navsds.datasets.types import Scene, make_tracks
 from navsds.inference.slot_filter import SlotFilter
-from navsds.models.association import PedestrianSlots
-from navsds.models.scene import SceneModel, scene_inputs
+from navsds.models.association import PDA, PedestrianSlots
+from navsds.models.scene import EgoMotion, SceneInputs, SceneModel, scene_inputs
 
 # the synthetic scenes have 8 vehicles besides the ego: 16 slots, 16 observation slots
 MODEL = SceneModel(PedestrianSlots(), num_objects=8)
@@ -143,3 +151,132 @@ def test_a_rank_swap_of_the_boxes_and_a_pedestrian_appearing_elsewhere_leave_hid
     assert np.all(out.p_exists[0, :4] > 0.4)
     assert np.all(out.p_exists[1, :4] > 0.4)
     assert np.all(np.linalg.norm(out.mean[1, :4] - out.mean[0, :4], axis=-1) < 2.0)  # no jump to the report
+
+
+# --------------------------------------------------------------------------------------------------
+# The filter as assumed-density filtering of the episode program
+
+
+@dataclass(frozen=True)
+class Still:
+    """Pedestrians that do not move: ``s_t = s_{t-1}`` (a Delta transition, so that the episode's only
+    latents are discrete and its evidence is exactly enumerable)."""
+
+    state_dim: int = field(default=2, init=False)
+
+    def initial(self, mean, cov):
+        return mean, cov
+
+    def predict(self, mean, cov):
+        return mean, cov
+
+    def transition(self, state):
+        return dist.Delta(state, event_dim=1)
+
+
+CAR = (10.0, -4.6, 0.0, 4.5, 1.9)
+
+
+def tiny_episode(egos, flags, reports, obs_std=0.05):
+    """One parked car, one slot (its whole shadow at step 0), one observation slot, the position a point
+    mass on one of K = 4 Gauss-Hermite nodes (spread = 1), pedestrians that do not move; the ego at
+    ``egos`` [T, 2], one step per second."""
+    slots = PedestrianSlots(dynamics=Still(), association=PDA(num_obs_slots=1, obs_std=obs_std), slots_per_region=1,
+                            points_per_axis=2, spread=1.0)
+    model = SceneModel(slots, num_objects=1, ego=EgoMotion(dt=1.0))
+    ego = jnp.asarray(egos, float)
+    t_count = ego.shape[0]
+    ego_init = ego[0] - jnp.array([1.0, 0.0])
+    inputs = SceneInputs(ego_init, jnp.diff(jnp.concatenate([ego_init[None], ego]), axis=0), ego,
+                         jnp.broadcast_to(jnp.asarray(CAR), (t_count, 1, 5)), jnp.ones((t_count, 1), bool),
+                         jnp.asarray(flags, float)[:, None], jnp.asarray(reports, float)[:, None, :])
+    return model, inputs
+
+
+def exact_log_evidence(model, inputs):
+    """log p(o_{0:T-1}) of the episode program: existence and the component enumerated, time unrolled
+    under ``markov`` (numpyro.contrib.funsor's log_density under enum)."""
+    program = enum(model.episode, first_available_dim=-2)
+    return float(jax.jit(lambda i: log_density(program, (i,), {}, {})[0])(inputs))
+
+
+def brute_force_log_evidence(model, inputs):
+    """The same by a sum over (I, z) in numpy, from the model's parts: the regions' prior, the
+    visibility of each node at each step, the PDA's per-pair term and the ego and object terms."""
+    slots, vis = model.pedestrians, model.visibility
+    steps = [inputs.step(t) for t in range(inputs.ego.shape[0])]
+    prior = model.initial_prior(steps[0])
+    comps = slots.components(prior, steps[0].boxes, steps[0].box_observed)
+    nodes, log_w = np.asarray(comps.nodes[0]), np.asarray(comps.log_w[0])
+    p = float(jax.nn.sigmoid(prior.logit_exists[0]))
+    terms = []
+    for exists, k in itertools.product((0, 1), range(len(nodes))):
+        lp = np.log(p if exists else 1 - p) + log_w[k]
+        for step in steps:
+            visible = not bool(vis.hidden(model.visibility_field(step), jnp.asarray(nodes[k:k + 1]))[0])
+            pair = slots.association.slot_log_likelihood(
+                step.flag, step.obs, step.ego, jnp.array([bool(exists) and visible]), jnp.asarray(nodes[k:k + 1])
+            )
+            lp += float(jnp.sum(pair)) + float(model.constant_log_density(step))
+        terms.append(lp)
+    return float(np.logaddexp.reduce(terms))
+
+
+def _nodes(model, inputs):
+    prior = model.initial_prior(inputs.step(0))
+    return np.asarray(model.pedestrians.components(prior).nodes[0])
+
+
+def test_where_each_step_leaves_a_gaussian_the_filter_is_the_episodes_exact_evidence():
+    # Why ADF is exact here: one slot (no association), point-mass components (every quantity a finite
+    # sum), and no step but the last tells one position from another: at step 0 the car hides every
+    # node, at step 1 (the ego beside the car) it hides none and nothing is reported. Both likelihoods are
+    # constant over the nodes, so the posterior over them stays the prior, whose moment match is the
+    # prior Gaussian again: the next step's nodes are the same nodes, and the ADF prior is the exact
+    # predictive. The last step's report, at a node, needs no further step.
+    egos = [[0, -1.75], [12, -1.75], [14, -1.75]]
+    node = _nodes(*tiny_episode(egos[:1], [0], [[0, 0]]))[1]
+    model, inputs = tiny_episode(egos, [0, 0, 1], [[0, 0], [0, 0], node + np.array([0.02, -0.03])])
+    vis = model.visibility
+    hidden = [np.asarray(vis.hidden(model.visibility_field(inputs.step(t)), jnp.asarray(_nodes(model, inputs))))
+              for t in range(3)]
+    assert hidden[0].all() and not hidden[1].any() and not hidden[2].any()  # the case is what it says
+    exact = exact_log_evidence(model, inputs)
+    np.testing.assert_allclose(exact, brute_force_log_evidence(model, inputs), rtol=1e-12)
+    out = jax.jit(SlotFilter(model).run)(inputs)
+    np.testing.assert_allclose(float(SlotFilter(model).log_evidence(inputs)), exact, rtol=1e-12)
+    # step by step: each step's ELBO is log p(o_t | o_{<t}), the difference of the truncated episodes'
+    truncated = [exact_log_evidence(*tiny_episode(egos[: t + 1], [0, 0, 1][: t + 1],
+                                                  np.asarray(inputs.obs[: t + 1, 0]))) for t in range(3)]
+    np.testing.assert_allclose(np.asarray(out.elbo), np.diff(truncated, prepend=0.0), rtol=1e-10)
+    # and the beliefs say so: the revealed, empty shadow lowers P(I), the report at a node makes it ~1
+    p = np.asarray(out.p_exists[:, 0])
+    assert p[0] == pytest.approx(0.5) and p[1] < 0.02 and p[2] > 0.999
+
+
+@pytest.mark.parametrize(
+    ("egos", "flags", "reports", "obs_std", "gap"),
+    [
+        # the ego at (4, 1) sees three of the four nodes, empty: the exact belief keeps ~97 % of the slot on
+        # the fourth, ADF moment-matches that to a Gaussian ~1.7 m wide and re-splits it onto new nodes, off
+        # the fourth; then a report exactly where the exact belief has its mass: ADF scores it 4.81 nats low
+        ([[0, -1.75], [4, 1.0], [14, -1.75]], [0, 0, 1], "node0", 0.5, 4.8073),
+        # the same partial reveal, then the ego at (8, -1.75) sees one more node, empty: the exact belief has
+        # almost no mass there, ADF's re-split nodes are all still hidden; its evidence is 0.002 nats high:
+        # ADF is neither a lower nor an upper bound
+        ([[0, -1.75], [4, 1.0], [8, -1.75]], [0, 0, 0], None, 0.05, -0.0019721),
+    ],
+)
+def test_where_a_step_leaves_no_gaussian_the_filter_misses_the_evidence_by_a_pinned_gap(
+    egos, flags, reports, obs_std, gap
+):
+    model, inputs = tiny_episode(egos, flags, [[0, 0]] * 3, obs_std)
+    nodes = _nodes(model, inputs)
+    hidden = np.asarray(model.visibility.hidden(model.visibility_field(inputs.step(1)), jnp.asarray(nodes)))
+    np.testing.assert_array_equal(hidden, [True, False, False, False])  # the partial reveal of step 1
+    if reports == "node0":
+        inputs = inputs._replace(obs=inputs.obs.at[2, 0].set(jnp.asarray(nodes[0])))
+    exact = exact_log_evidence(model, inputs)
+    np.testing.assert_allclose(exact, brute_force_log_evidence(model, inputs), rtol=1e-12)
+    adf = float(SlotFilter(model).log_evidence(inputs))
+    assert exact - adf == pytest.approx(gap, abs=1e-4)
