@@ -205,13 +205,14 @@ def _casts_shadow(box: jax.Array, view: _BoxView) -> jax.Array:
 
 
 def line_of_sight_hidden(ego: jax.Array, corners: jax.Array, inside: jax.Array, valid: jax.Array,
-                         points: jax.Array, owner: jax.Array | None = None) -> jax.Array:
+                         points: jax.Array, owner: jax.Array | None = None, near: jax.Array | None = None) -> jax.Array:
     """[P] bool: the paper's eq. 2 against K occluders, hidden iff hidden by any.
 
     A point is hidden by occluder k when it lies strictly on the occluder's side of the line through
     the ego and the corner: the orientation of (ego, corner, point) has the sign of (ego, corner,
-    inside). Points exactly on the line count as visible, as in eq. 2's strict inequality. Only
-    orientation signs (2-D cross products) are used: no division.
+    inside). Points exactly on the line count as visible, as in eq. 2's strict inequality. With
+    ``near``, only points beyond ``near`` along the sight line, ``(p - ego) . (corner - ego) > near``,
+    are hidden. Only signs of cross and dot products are used: no division.
 
     Args:
         ego: [2] sensor position (metres).
@@ -220,51 +221,67 @@ def line_of_sight_hidden(ego: jax.Array, corners: jax.Array, inside: jax.Array, 
         valid: [K] bool, occluders to use.
         points: [P, 2] query points.
         owner: [P] int, the occluder each point belongs to (it does not hide its own), -1 for none.
+        near: [K] m^2, where each shadow starts along its sight line (None: eq. 2's whole half-plane).
     """
     ray = corners - ego  # [K, 2]
     side_occluder = cross2(ray, inside - ego)  # [K]
-    side_point = cross2(ray[:, None], points[None] - ego)  # [K, P]
-    same = (side_point * side_occluder[:, None]) > 0
-    return jnp.any(_not_owned(same & valid[:, None], owner), axis=0)
+    relative = points[None] - ego  # [1, P, 2]
+    side_point = cross2(ray[:, None], relative)  # [K, P]
+    hit = ((side_point * side_occluder[:, None]) > 0) & valid[:, None]
+    if near is not None:
+        hit = hit & (jnp.sum(ray[:, None] * relative, -1) > near[:, None])
+    return jnp.any(_not_owned(hit, owner), axis=0)
 
 
 class SightLines(NamedTuple):
     """The field of :class:`LineOfSight` at one step: the ``ego`` [2] and per occluder the ``corners``
-    [K, 2] its sight line grazes, a point ``inside`` [K, 2] it (its centre) and ``valid`` [K] bool."""
+    [K, 2] its sight line grazes, a point ``inside`` [K, 2] it (its centre), ``near`` [K] m^2 where its
+    shadow starts along the sight line (:func:`line_of_sight_hidden`) and ``valid`` [K] bool."""
 
     ego: jax.Array
     corners: jax.Array
     inside: jax.Array
+    near: jax.Array
     valid: jax.Array
 
 
-def _sight_line(ego: jax.Array, box: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(the corner [2] eq. 2's sight line grazes, whether the box casts a shadow) for one box [5]."""
+def _sight_line(ego: jax.Array, box: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(the corner [2] eq. 2's sight line grazes, where the box starts along that line, whether the box
+    casts a shadow) for one box [5] (class docstring of LineOfSight: which corner and why)."""
     view = _box_view(ego, box)
-    # the farther of the two tangent corners (module docstring of LineOfSight: why)
     left = view.lx**2 + view.ly**2 >= view.rx**2 + view.ry**2
-    u, v = jnp.where(left, view.lx, view.rx), jnp.where(left, view.ly, view.ry)
+    u, v = jnp.where(left, view.lx, view.rx), jnp.where(left, view.ly, view.ry)  # box frame, from the ego
     corner = jnp.stack([view.c * u - view.s * v, view.s * u + view.c * v]) + ego
-    return corner, _casts_shadow(box, view)
+    # the box's nearest extent along the ray (u, v): the least (corner - ego) . (u, v) over its corners
+    along = [(sx * view.half_l - view.ex) * u + (sy * view.half_w - view.ey) * v for sx in (-1, 1) for sy in (-1, 1)]
+    return corner, jnp.min(jnp.stack(along)), _casts_shadow(box, view)
 
 
 @dataclass(frozen=True)
 class LineOfSight:
     """The paper's eq. 2: a point is hidden by an occluder when it lies beyond the straight sight line
-    from the ego through the occluder's corner, on the occluder's side (:func:`line_of_sight_hidden`).
+    from the ego through the occluder's corner, on the occluder's side, and beyond the occluder along
+    that line (:func:`line_of_sight_hidden` with ``near``).
 
     Corners from the boxes: of the two tangent corners a box shows the ego (the corners its sight lines
     graze), the farther one. In the paper's setting, an ego approaching a parked car beside its lane,
     that is the car's front corner by the road, and its sight line bounds the ground the car hides
-    ahead of it; the nearer tangent's line would hide the road beyond the car. One straight line per
-    occluder is eq. 2's simplification, and it shows: each occluder hides a half-plane, unbounded
-    (behind the ego too, beyond any reach), and once the ego has passed the car's head the line hides
-    ground ahead of the car the ego does see. A box without area, or with the ego inside, hides nothing.
+    ahead of it; the nearer tangent's line would hide the road beyond the car.
+
+    Beyond the occluder: eq. 2 is the paper's formula for a pedestrian by the car's head, where "the line
+    of sight from the ego to the pedestrian crosses the car" and "the pedestrian is on the far side of
+    the line" agree. Taken over the whole plane, the half-plane would also hide everything behind the ego
+    and between the ego and the car, where no line of sight crosses it; in a street of parked cars the
+    half-planes of the two kerbs then hide every other vehicle and pedestrian. So a point nearer than the
+    box along the sight line (the least projection of its corners) is visible. One straight line per
+    occluder still shows: beyond the box the whole side is hidden (past any reach), and once the ego has
+    passed the car's head the line hides ground ahead of the car the ego does see. A box without area,
+    or with the ego inside, hides nothing.
 
     Attributes:
         region_reach: metres that the t = 0 regions (:meth:`regions`) extend beyond the tangent corners.
             Eq. 2 bounds no region of its own, so a pedestrian nobody has seen is placed in the part of
-            each half-plane behind the box: the box's occlusion polygon, which lies inside the half-plane.
+            each shadow behind the box: the box's occlusion polygon, which lies inside it.
     """
 
     region_reach: float = 20.0
@@ -278,12 +295,12 @@ class LineOfSight:
 
     def field(self, ego: jax.Array, occluders: BoxOccluders) -> SightLines:
         """The sight line of every box [K] from ``ego`` [2]."""
-        corners, ok = jax.vmap(_sight_line, in_axes=(None, 0))(ego, occluders.boxes)
-        return SightLines(ego, corners, occluders.boxes[:, :2], ok & occluders.valid)
+        corners, near, ok = jax.vmap(_sight_line, in_axes=(None, 0))(ego, occluders.boxes)
+        return SightLines(ego, corners, occluders.boxes[:, :2], near, ok & occluders.valid)
 
     def hidden(self, field: SightLines, points: jax.Array, owner: jax.Array | None = None) -> jax.Array:
         """[P] bool for ``points`` [P, 2]."""
-        return line_of_sight_hidden(field.ego, field.corners, field.inside, field.valid, points, owner)
+        return line_of_sight_hidden(field.ego, field.corners, field.inside, field.valid, points, owner, field.near)
 
     def detection_probability(self, field: SightLines, points: jax.Array,
                               owner: jax.Array | None = None) -> jax.Array:

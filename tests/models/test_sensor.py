@@ -85,8 +85,8 @@ def test_with_line_of_sight_the_sensor_hides_what_eq2_hides(scene_and_obs):
     obs = jax.jit(Sensor(visibility=los, num_slots=4).observe)(inputs)
     for t in (0, 45, 90):
         field = los.field(inputs.ego[t], los.occluders(inputs.boxes[:, t], inputs.box_valid[:, t]))
-        hidden = line_of_sight_hidden(field.ego, field.corners, field.inside, field.valid, inputs.pedestrians[:, t])
+        hidden = line_of_sight_hidden(field.ego, field.corners, field.inside, field.valid, inputs.pedestrians[:, t],
+                                      near=field.near)
         np.testing.assert_array_equal(obs.pedestrian_visible[:, t], np.asarray(inputs.pedestrian_valid[:, t]) & ~hidden)
-    # eq. 2 hides a half-plane per occluder, the polygons a bounded shadow within it: fewer are seen
-    visible, polygon_visible = np.asarray(obs.pedestrian_visible), np.asarray(polygon_obs.pedestrian_visible)
-    assert not (visible & ~polygon_visible).any() and polygon_visible.sum() > visible.sum()
+    # eq. 2's shadows have no end: on this street of parked cars it hides more than the polygons
+    assert np.asarray(polygon_obs.pedestrian_visible).sum() > np.asarray(obs.pedestrian_visible).sum()

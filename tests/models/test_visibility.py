@@ -107,9 +107,9 @@ def test_a_box_ahead_hides_the_points_behind_it(model):
     occ = BoxOccluders(jnp.array([[10.0, 0.0, 0.3, 2.0, 2.0]]), jnp.array([True]))
     points = jnp.array([[15.0, 0.0], [25.0, 0.0], [40.0, 0.0], [15.0, 6.0], [5.0, 0.0], [10.0, 0.0]])
     hidden = _hidden(model, jnp.zeros(2), occ, points)
-    # the polygons stop at the reach and start at the box; eq. 2's half-plane does neither
+    # the polygons stop at the reach, line of sight's shadow does not; both start at the box
     los = isinstance(model, LineOfSight)
-    np.testing.assert_array_equal(hidden, [True, True, los, False, los, True])
+    np.testing.assert_array_equal(hidden, [True, True, los, False, False, True])
     # its own box does not hide a point that belongs to it
     assert not _hidden(model, jnp.zeros(2), occ, points[-1:], owner=jnp.array([0]))[0]
     # an ego inside the box, a masked box and a box without extent hide nothing
@@ -176,19 +176,26 @@ def test_line_of_sight_grazes_the_farther_tangent_corner():
     ego = jnp.array([-30.0, -1.75])
     field = los.field(ego, occ)
     np.testing.assert_allclose(field.corners, [[12.25, -3.65]], atol=1e-12)
-    ahead_of_the_car, road_ahead, behind_the_ego = [13.0, -4.5], [50.0, -1.75], [-40.0, -3.0]
-    hidden = los.hidden(field, jnp.array([ahead_of_the_car, road_ahead, behind_the_ego]))
-    # eq. 2's half-plane reaches behind the ego too: its one straight line bounds nothing else
-    np.testing.assert_array_equal(hidden, [True, False, True])
+    ahead, road_ahead, behind_the_car, far_kerb, behind_the_ego = (
+        [13.0, -4.5], [50.0, -1.75], [9.0, -6.0], [80.0, -8.0], [-40.0, -3.0])
+    hidden = los.hidden(field, jnp.array([ahead, road_ahead, behind_the_car, far_kerb, behind_the_ego]))
+    # beyond the car along the sight line its whole side is hidden, past any reach; behind the ego, where
+    # eq. 2's half-plane also reaches, no line of sight crosses the car
+    np.testing.assert_array_equal(hidden, [True, False, True, True, False])
+    whole_half_plane = line_of_sight_hidden(ego, field.corners, field.inside, field.valid, jnp.array([behind_the_ego]))
+    assert bool(whole_half_plane[0])
     # the other tangent corner's line would hide the road ahead
     other = line_of_sight_hidden(ego, jnp.array([[7.75, -5.55]]), jnp.array([[10.0, -4.6]]), jnp.array([True]),
                                  jnp.array([road_ahead]))
     assert bool(other[0])
 
 
-def test_what_the_polygons_hide_line_of_sight_hides_too_and_its_regions_are_hidden():
-    # each occlusion polygon lies in its box's eq. 2 half-plane (the sight line grazes one of the polygon's
-    # tangent corners), so the polygons' hidden set is inside line of sight's, up to rounding on the line
+def test_where_a_box_spans_less_than_a_right_angle_its_polygon_lies_in_line_of_sights_shadow():
+    # the polygon is the convex hull of the box and the two far points: every vertex is on the sight line's
+    # shadow side (the line grazes one of its tangent corners) and, when the two tangent rays make less than
+    # a right angle, no nearer along the sight line than the box itself. So there the polygons' hidden set
+    # is inside line of sight's (up to rounding on the line), and so are its regions, the polygons; a box
+    # close beside the ego, spanning more, is where one straight line cannot follow the shadow
     rng = np.random.default_rng(3)
     n_box = 300
     ego = rng.uniform(-5, 5, (n_box, 2))
@@ -208,24 +215,28 @@ def test_what_the_polygons_hide_line_of_sight_hides_too_and_its_regions_are_hidd
         return polygons.hidden(polygons.field(e, occ), p), los.hidden(field, p), inside, field.corners[0]
 
     poly, sight, in_region, corner = (np.asarray(a) for a in jax.vmap(answers)(ego, boxes, points))
-    ray, rel = corner[:, None] - ego[:, None], points - ego[:, None]
-    distance_to_line = np.abs(ray[..., 0] * rel[..., 1] - ray[..., 1] * rel[..., 0]) / np.linalg.norm(ray, axis=-1)
-    on_line = distance_to_line < BOUNDARY_TOLERANCE
-    assert poly.sum() > 500 and (sight & ~poly).sum() > 500  # both sets substantial, line of sight's larger
-    assert not (poly & ~sight & ~on_line).any()
-    # the regions the slots are placed in are the polygons: hidden under line of sight
-    np.testing.assert_array_equal(in_region, poly)
-    # the corner is the farther of the two tangent corners, found independently: the ego's neighbours on
-    # the convex hull of the ego and the box
+    # the tangent corners, found independently: the ego's neighbours on the convex hull of ego and box
     corners = box_corners_numpy(boxes)
-    for k in range(100):
+    narrow = np.zeros(n_box, bool)
+    for k in range(n_box):
         if shapely.Polygon(corners[k]).covers(shapely.Point(ego[k])):
             continue
         ring = np.asarray(shapely.MultiPoint(np.vstack([ego[k], corners[k]])).convex_hull.exterior.coords)[:-1]
         i = int(np.argmin(np.linalg.norm(ring - ego[k], axis=1)))
         tangents = np.stack([ring[(i - 1) % len(ring)], ring[(i + 1) % len(ring)]])
+        # line of sight's corner is the farther of the two
         farther = tangents[np.argmax(np.linalg.norm(tangents - ego[k], axis=1))]
         np.testing.assert_allclose(corner[k], farther, atol=1e-9)
+        narrow[k] = np.dot(tangents[0] - ego[k], tangents[1] - ego[k]) > 0
+    assert narrow.sum() > 250 and (~narrow).sum() > 0
+    ray, rel = corner[:, None] - ego[:, None], points - ego[:, None]
+    distance_to_line = np.abs(ray[..., 0] * rel[..., 1] - ray[..., 1] * rel[..., 0]) / np.linalg.norm(ray, axis=-1)
+    on_line = distance_to_line < BOUNDARY_TOLERANCE
+    poly, sight, on_line = poly[narrow], sight[narrow], on_line[narrow]
+    assert poly.sum() > 500 and (sight & ~poly).sum() > 500  # both sets substantial, line of sight's larger
+    assert not (poly & ~sight & ~on_line).any()
+    # the regions the slots are placed in are the polygons
+    np.testing.assert_array_equal(in_region[narrow], poly)
 
 
 def test_hidden_over_time_of_either_rule_is_its_step_by_step_answer():
