@@ -1,4 +1,5 @@
-"""`navsds occlusion validate` and `scan`: thin formatting over the library functions."""
+"""`navsds occlusion validate` and `scan`: thin formatting over the library functions, under either
+visibility model."""
 
 import json
 
@@ -15,6 +16,25 @@ def test_validate_json_has_the_confusion_keys(capsys, shared_data):
     out = json.loads(capsys.readouterr().out)
     assert {"tp", "fp", "tn", "fn", "accuracy", "balanced_accuracy", "n_boxes"} <= set(out)
     assert out["n_boxes"] == 7251 and out["reach"] == 20.0
+
+
+@pytest.mark.real_data
+def test_validate_with_line_of_sight_hides_more_of_the_log(capsys, shared_data):
+    results = {}
+    for visibility in ("los", "polygons"):
+        assert main(["occlusion", "validate", str(shared_data(AV2_LOG)), "--visibility", visibility, "--json"]) == 0
+        results[visibility] = json.loads(capsys.readouterr().out)
+    los, polygons = results["los"], results["polygons"]
+    assert los["n_boxes"] == polygons["n_boxes"] == 7251
+    assert los["visibility"].startswith("LineOfSight") and los["reach"] is None
+    # eq. 2's shadows have no far end: it catches most lidar-empty boxes, and calls many seen ones hidden
+    assert los["tp"] > 5 * polygons["tp"] and los["fp"] > 4 * polygons["fp"]
+    assert los["tp"] + los["fn"] == polygons["tp"] + polygons["fn"]  # the same lidar labels
+
+
+def test_validate_refuses_a_reach_for_line_of_sight(capsys, tmp_path):
+    assert main(["occlusion", "validate", str(tmp_path), "--visibility", "los", "--reach", "10"]) == 2
+    assert "--reach applies to --visibility polygons" in capsys.readouterr().err
 
 
 @pytest.mark.real_data

@@ -42,19 +42,19 @@ def test_the_spec_likelihood_is_the_numpyro_model_with_the_discrete_sites_summed
     args = spec.train_args
     # positions: at the report, in the shadow, in the open, and one of each slot's far tail
     pos = jnp.array([[[6.3, -3.4], [0.0, 3.0]], [[12.0, -7.0], [6.35, -3.45]], [[1.0, 1.0], [20.0, -9.0]]])
-    assert np.asarray(points_hidden(model.polygons(inputs), pos.reshape(-1, 2))).any()  # hidden ones too
-    values = {"slots/state_0": pos[:, 0], "slots/state_1": pos[:, 1]}
+    assert np.asarray(points_hidden(model.visibility_field(inputs), pos.reshape(-1, 2))).any()  # hidden ones too
+    values = {"scene/slots/state_0": pos[:, 0], "scene/slots/state_1": pos[:, 1]}
     configs = jnp.array([[0, 0], [0, 1], [1, 0], [1, 1]], dtype=float)  # the rows of existence_log_joint
 
     def conditioned(v, config):  # numpyro's log p(o, s, I = config), components and association summed
-        fixed = handlers.condition(model, data={"slots/exists_0": config[0], "slots/exists_1": config[1]})
+        fixed = handlers.condition(model, data={"scene/slots/exists_0": config[0], "scene/slots/exists_1": config[1]})
         return enumerated_log_joint(fixed)(v, args)
 
     want = jax.jit(jax.vmap(jax.vmap(conditioned, in_axes=(None, 0)), in_axes=(0, None)))(values, configs)
 
     @jax.jit  # one compile, not op-by-op dispatch
     def ours(v):
-        p = jnp.stack([v["slots/state_0"], v["slots/state_1"]], 1)
+        p = jnp.stack([v["scene/slots/state_0"], v["scene/slots/state_1"]], 1)
         log_s = jax.vmap(lambda q: position_log_prior(model, q, inputs, prior))(p)
         ll = jax.vmap(spec.pointwise_log_likelihood, in_axes=(0, None))(v, args)[:, 0]
         joint = jax.vmap(lambda q: existence_log_joint(model, q, inputs, prior))(p)
@@ -81,7 +81,7 @@ def test_cavi_monte_carlo_elbo_equals_the_closed_form_where_a1_a2_are_exact():
     nodes, visible = np.asarray(terms.nodes), np.asarray(terms.node_visible) > 0
     reports = np.stack([nodes[j, np.flatnonzero(visible[j])[0]] for j in range(2)] + [np.zeros(2)]) + 0.1
     reports[2] = 0.0
-    assert not np.asarray(points_hidden(model.polygons(inputs), jnp.asarray(reports[:2]))).any()
+    assert not np.asarray(points_hidden(model.visibility_field(inputs), jnp.asarray(reports[:2]))).any()
     assert (~visible).any()  # slot 0 has hidden nodes, which Q(z) leaves out
     inputs = inputs._replace(obs=jnp.asarray(reports))
     state = jax.jit(guide.init)(jax.random.PRNGKey(0), inputs, prior)
@@ -115,7 +115,7 @@ def _exact_one_slot(model, inputs, prior):
         indexing="ij",
     )
     pts = np.stack([gx.ravel(), gy.ravel()], -1)
-    visible = ~np.asarray(jax.jit(points_hidden)(model.polygons(inputs), jnp.asarray(pts)))
+    visible = ~np.asarray(jax.jit(points_hidden)(model.visibility_field(inputs), jnp.asarray(pts)))
     r_inv = np.linalg.inv(r)
     seen = []  # per component: P(v(s) = 1 | z)
     for node in nodes:
@@ -175,7 +175,7 @@ def test_cavi_and_svi_reach_the_exact_posterior_of_a_one_slot_step():
     z = jax.random.categorical(k1, comps.log_w[0], shape=(20000,))
     chol = jnp.linalg.cholesky(comps.comp_cov[0, :2, :2])
     from_prior = comps.nodes[0, z, :2] + jax.random.normal(k2, (20000, 2)) @ chol.T
-    assert abs(p_svi - float(conditional({"slots/state_0": from_prior}))) < 0.025
+    assert abs(p_svi - float(conditional({"scene/slots/state_0": from_prior}))) < 0.025
     for row in (cavi, svi):
         # the importance-sampled evidence is the exact one (1000 draws, k-hat < 0.7) ...
         assert row.scores["psis_khat"] < 0.7, row.algorithm

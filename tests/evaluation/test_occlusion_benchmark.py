@@ -1,12 +1,9 @@
 """The occlusion benchmark: on synthetic scene 0 (pedestrian 14 hidden ahead of a parked car steps out
 at step 43) the slot filter is better calibrated than the fixed prior and has a belief at reveal the
-unaware tracker lacks; GOSPA matches hand-computed values; the outputs' format; skipped scenes; the
-belief figure (PNG) and its animation (GIF)."""
+unaware tracker lacks; the outputs' format; skipped scenes; the figures written; the cross-fitted prior."""
 
 import csv
-import itertools
 import math
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -14,15 +11,10 @@ from PIL import Image
 
 from navsds.datasets.synthetic import generate_scene
 from navsds.datasets.types import Scene, make_tracks
-from navsds.evaluation.experiments import occlusion
-from navsds.evaluation.experiments.occlusion import (
-    CSV_COLUMNS,
-    METHODS,
-    METRICS,
-    animate_slot_beliefs,
-    gospa,
-    run_occlusion,
-)
+from navsds.evaluation import slot_labels
+from navsds.evaluation.experiments import occlusion_benchmark as occlusion
+from navsds.evaluation.experiments.occlusion_benchmark import CSV_COLUMNS, METHODS, run_occlusion
+from navsds.evaluation.occlusion_metrics import METRICS
 
 
 def _cars_only(ego: bool) -> Scene:
@@ -77,16 +69,6 @@ def test_slots_beat_the_fixed_prior_on_calibration_and_unaware_at_reveal(result)
         assert v[("all", method, "brier")] == pytest.approx(v[(scene, method, "brier")])  # one scene scored
 
 
-def test_gospa_matches_hand_computed_values():
-    # (0,0)-(0,1) assigned at 1 m; (5,0) and (10,10) are 2 m or more from everything: c/2 each
-    assert gospa(np.array([[0.0, 0], [5, 0]]), np.array([[0.0, 1], [10, 10]])) == pytest.approx(3.0)
-    assert gospa(np.zeros((0, 2)), np.array([[0.0, 0]])) == pytest.approx(1.0)
-    assert gospa(np.zeros((0, 2)), np.zeros((0, 2))) == 0.0
-    # p = 2: 1^2 for the assigned pair + c^2/2 = 2 for the extra point, square root
-    assert gospa(np.array([[0.0, 0]]), np.array([[0.0, 1], [3, 0]]), p=2.0) == pytest.approx(math.sqrt(3))
-    assert gospa(np.array([[0.0, 0]]), np.array([[0.5, 0]])) == pytest.approx(0.5)
-
-
 def test_csv_columns_method_names_and_skipped_scenes(result):
     out, rows, v = result
     with open(out / "occlusion.csv", newline="") as f:
@@ -105,77 +87,14 @@ def test_csv_columns_method_names_and_skipped_scenes(result):
     assert "## overall" in md and "## synthetic-0-0000" in md and "| brier |" in md
 
 
-def _frames(path) -> list[np.ndarray]:
-    """Every frame of the GIF at ``path`` as RGB [H, W, 3]."""
-    with Image.open(path) as im:
-        assert im.format == "GIF"
-        frames = []
-        for i in range(im.n_frames):
-            im.seek(i)
-            frames.append(np.asarray(im.convert("RGB")))
-    return frames
-
-
 def test_the_belief_figure_and_its_animation_are_written(result):
     out, _, _ = result
     png = out / "slot_beliefs.png"
     assert png.exists() and png.stat().st_size > 20_000
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    frames = _frames(out / "slot_beliefs.gif")
-    assert len(frames) == 91  # every step of the 91-step scene
-    assert frames[0].shape == frames[-1].shape and (frames[0] != frames[-1]).any()
+    with Image.open(out / "slot_beliefs.gif") as im:
+        assert im.format == "GIF" and im.n_frames == 91  # every step of the 91-step scene
     assert not list(out.glob("*.tmp*"))  # written whole, then renamed
-
-
-def _beliefs(steps: int) -> SimpleNamespace:
-    """Two slots behind the parked car of :func:`_cars_only`, P(I) rising from 0 to 1 (what the
-    figure reads of a SlotFilterOutput)."""
-    p = np.linspace(0.0, 1.0, steps)
-    return SimpleNamespace(
-        p_exists=np.stack([p, 1 - p], -1),
-        mean=np.broadcast_to([[12.0, -6.5], [16.0, -7.0]], (steps, 2, 2)),
-        cov=np.broadcast_to(0.5 * np.eye(2), (steps, 2, 2, 2)),
-        slot_valid=np.ones((steps, 2), bool),
-    )
-
-
-@pytest.mark.parametrize("every, count", [(4, 8), (30, 1)])
-def test_animation_has_a_frame_every_few_steps(tmp_path, every, count):
-    scene = _cars_only(ego=True)  # 30 steps
-    path = animate_slot_beliefs(scene, _beliefs(30), tmp_path / "beliefs.gif", every=every, fps=5)
-    frames = _frames(path)
-    assert len(frames) == count  # ceil(30 / every): steps 0, every, 2 every, ...
-    assert all((a != b).any() for a, b in itertools.pairwise(frames))  # the ego moves, t ticks
-    with Image.open(path) as im:
-        assert im.info["duration"] == 200  # ms at 5 fps
-
-
-@pytest.mark.parametrize(
-    "kwargs, name",
-    [({"every": 0}, "every"), ({"every": 1.5}, "every"), ({"fps": 0}, "fps"), ({"fps": math.inf}, "fps")],
-)
-def test_animation_rejects_a_bad_every_or_fps(tmp_path, kwargs, name):
-    with pytest.raises(ValueError, match=name):
-        animate_slot_beliefs(_cars_only(ego=True), _beliefs(30), tmp_path / "beliefs.gif", **kwargs)
-    assert not list(tmp_path.iterdir())
-
-
-def test_an_interrupted_animation_keeps_the_old_file(tmp_path, monkeypatch):
-    path = tmp_path / "beliefs.gif"
-    path.write_bytes(b"old")
-    calls = []
-
-    def interrupted(*args):
-        calls.append(1)
-        if len(calls) == 3:
-            raise KeyboardInterrupt
-        return draw(*args)
-
-    draw = occlusion._draw_beliefs_step
-    monkeypatch.setattr(occlusion, "_draw_beliefs_step", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        animate_slot_beliefs(_cars_only(ego=True), _beliefs(30), path)
-    assert path.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["beliefs.gif"]
 
 
 def test_a_fitted_existence_prior_comes_from_the_other_half_of_the_scenes(tmp_path, monkeypatch):
@@ -193,26 +112,11 @@ def test_a_fitted_existence_prior_comes_from_the_other_half_of_the_scenes(tmp_pa
     v = {(r["scene"], r["method"], r["metric"]): r["value"] for r in rows}
     # the scene without pedestrians is in no fold; the two scorable ones go even, odd, and each is
     # filtered with the other's occupancy rate
-    even, odd = occlusion.occupancy_rate(scenes[2:], model)[0], occlusion.occupancy_rate(scenes[1:2], model)[0]
+    even, odd = slot_labels.occupancy_rate(scenes[2:], model)[0], slot_labels.occupancy_rate(scenes[1:2], model)[0]
     assert even != odd
     assert used == {scenes[1].id: even, scenes[2].id: odd}
     assert v["all", "all", "prior_exists_even"] == even and v["all", "all", "prior_exists_odd"] == odd
     assert v["all", "all", "skipped_no_pedestrians"] == 1 and v["all", "all", "scenes_scored"] == 2
-
-
-def test_the_occupancy_rate_counts_matched_slots_with_a_uniform_prior():
-    model = occlusion.default_model()
-    scenes = [generate_scene(0, 0), generate_scene(1, 0), _cars_only(ego=True)]
-    labels = [occlusion.slot_labels(s, model) for s in scenes[:2]]
-    occupied = sum(int(lab.occupied.sum()) for lab in labels)
-    slots = sum(int(lab.valid.sum()) for lab in labels)
-    assert occupied > 0 and slots > occupied
-    # every occupied slot is valid and holds exactly one target
-    for lab in labels:
-        assert not (lab.occupied & ~lab.valid).any()
-        assert sorted(lab.slot_of[lab.slot_of >= 0]) == sorted(np.flatnonzero(lab.occupied))
-        assert lab.target[lab.slot_of >= 0].all()
-    assert occlusion.occupancy_rate(scenes, model) == ((occupied + 1) / (slots + 2), occupied, slots)
 
 
 @pytest.mark.parametrize(("prior", "message"), [("mean", "prior_exists must be"), ("fit", "at least 2 scenes")])

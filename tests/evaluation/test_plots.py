@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from navsds.datasets.synthetic import generate_scene
-from navsds.evaluation.experiments.occlusion import default_model
+from navsds.evaluation.experiments.occlusion_benchmark import default_model
 from navsds.evaluation.plots import plot_occlusion, plot_slot_existence
 from navsds.models.scene import scene_inputs
 

@@ -1,12 +1,13 @@
-"""Occlusion checks: the confusion counts, box visibility on a hand-made scene, and the measured
-agreement with the AV2 lidar labels and the WOMD scan on the real data."""
+"""A visibility model checked on data: the confusion counts, box visibility on a hand-made scene under
+either rule, and the measured agreement with the AV2 lidar labels and the WOMD scan on the real data."""
 
 import numpy as np
 import pytest
 
 from navsds.datasets import iter_scenes
 from navsds.datasets.types import Scene, make_tracks
-from navsds.evaluation.occlusion import box_hidden, confusion, scan_scene, validate_av2
+from navsds.evaluation.visibility_validation import box_hidden, confusion, scan_scene, validate_av2
+from navsds.models.visibility import LineOfSight, OcclusionPolygons
 
 
 def test_confusion_counts_hidden_as_positive():
@@ -29,11 +30,14 @@ def _scene():
 def test_box_hidden_behind_a_car_and_not_beside_it():
     hidden = box_hidden(_scene())
     np.testing.assert_array_equal(hidden[:, 0], [False, False, True, False])
-    assert not box_hidden(_scene(), reach=2.0)[2, 0]  # the shadow stops short of the pedestrian
+    assert not box_hidden(_scene(), OcclusionPolygons(reach=2.0))[2, 0]  # the shadow stops short of the pedestrian
+    # eq. 2's shadow has no end: the pedestrian behind the car is hidden whatever the distance
+    np.testing.assert_array_equal(box_hidden(_scene(), LineOfSight())[:, 0], [False, False, True, False])
 
 
-def test_scan_names_the_occluder():
-    scan = scan_scene(_scene())
+@pytest.mark.parametrize("visibility", [None, LineOfSight()], ids=["polygons", "los"])
+def test_scan_names_the_occluder(visibility):
+    scan = scan_scene(_scene(), visibility)
     np.testing.assert_array_equal(scan.hidden[:, 0], [True, False])
     assert scan.vehicle_ids[scan.hidden_by[0, 0]].tolist() == ["v"]
 
@@ -42,7 +46,7 @@ def test_scan_names_the_occluder():
 @pytest.mark.usefixtures("fully_optimised")
 def test_av2_validation_numbers(shared_data):
     scene = next(iter_scenes(shared_data("argoverse2") / "sensor" / "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"))
-    result = validate_av2([scene], reach=20.0)
+    result = validate_av2([scene], OcclusionPolygons(reach=20.0))
     assert result["tp"] + result["fp"] + result["tn"] + result["fn"] == result["n_boxes"] == 7251
     # measured: the lidar-empty boxes within 30 m are almost all inside occlusion polygons...
     near = [row for row in result["by_range"] if row["max"] <= 30.0]
@@ -52,7 +56,7 @@ def test_av2_validation_numbers(shared_data):
     far = [row for row in result["by_range"] if row["min"] >= 30.0]
     assert sum(r["fn"] for r in far) > 5 * sum(r["tp"] for r in far)
     # a longer shadow predicts more boxes hidden
-    longer = validate_av2([scene], reach=80.0)
+    longer = validate_av2([scene], OcclusionPolygons(reach=80.0))
     assert longer["tp"] + longer["fp"] > result["tp"] + result["fp"]
     assert longer["tp"] > result["tp"]
 
