@@ -73,7 +73,7 @@ def belief_scores(
     reveal: dict[int, int],
     belief_before_report: bool = True,
 ) -> dict[str, tuple[float, float]]:
-    """Every metric of :data:`METRICS` as ``(sum, count)`` (:func:`metric_value` turns it into the value).
+    """Every metric of ``METRICS`` as ``(sum, count)`` (:func:`metric_value` turns it into the value).
 
     Args:
         beliefs: the method's beliefs over T steps.

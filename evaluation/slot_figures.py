@@ -31,7 +31,7 @@ from matplotlib.patches import Patch
 from PIL import Image
 
 from navsds.datasets.types import Scene
-from navsds.evaluation.experiments.outputs import replacing
+from navsds.evaluation.outputs import replacing
 from navsds.models.sensor import scene_boxes
 from navsds.models.visibility import OcclusionPolygons, Visibility, box_corners_numpy
 

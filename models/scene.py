@@ -5,7 +5,7 @@ pedestrians (existence and state), L observation slots.
 (:func:`~navsds.models.submodel.submodel_scope`): :class:`EgoMotion`, :class:`ObservedObjects` and the
 pedestrian slots (:class:`~navsds.models.association.PedestrianSlots`, with their dynamics,
 visibility and association). :meth:`SceneModel.episode` is the whole episode as one NumPyro program;
-:meth:`SceneModel.__call__` is one step given the step's slot prior, the model the slot filter and
+``SceneModel.__call__`` is one step given the step's slot prior, the model the slot filter and
 its CAVI guide solve (:mod:`navsds.inference.slot_filter`). Both build a step with the same code.
 :func:`scene_inputs` turns a :class:`~navsds.datasets.types.Scene` into :class:`SceneInputs` through
 the :class:`~navsds.models.sensor.Sensor`. Equations and sites: ``docs/models/occlusion.rst``.

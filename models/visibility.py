@@ -99,15 +99,20 @@ class Visibility(Protocol):
       in them).
     """
 
-    def occluders(self, boxes: jax.Array, valid: jax.Array) -> Any: ...
+    def occluders(self, boxes: jax.Array, valid: jax.Array) -> Any:
+        """The occluders of the step's ``boxes`` [..., K, 5], rows ``valid`` [..., K]."""
 
-    def field(self, ego: jax.Array, occluders: Any) -> Any: ...
+    def field(self, ego: jax.Array, occluders: Any) -> Any:
+        """The pytree every query of the step reads, from ``ego`` [2] (metres), built once."""
 
-    def hidden(self, field: Any, points: jax.Array, owner: jax.Array | None = None) -> jax.Array: ...
+    def hidden(self, field: Any, points: jax.Array, owner: jax.Array | None = None) -> jax.Array:
+        """[P] bool: the ``points`` [P, 2] the ego cannot see."""
 
-    def detection_probability(self, field: Any, points: jax.Array, owner: jax.Array | None = None) -> jax.Array: ...
+    def detection_probability(self, field: Any, points: jax.Array, owner: jax.Array | None = None) -> jax.Array:
+        """[P]: how likely an object at each point is detected (bool for a deterministic rule)."""
 
-    def regions(self, ego: jax.Array, occluders: Any) -> Polygons: ...
+    def regions(self, ego: jax.Array, occluders: Any) -> Polygons:
+        """Convex regions [K, 5, 2] inside the hidden set where a pedestrian nobody has seen may stand."""
 
 
 def hidden_over_time(visibility: Visibility, ego: jax.Array, occluders: Any, points: jax.Array,

@@ -30,8 +30,8 @@ import numpy as np
 from tqdm import tqdm
 
 from navsds.datasets.ethucy import DT, SCENES, leave_one_out, read_source, sequence_windows
-from navsds.evaluation.experiments.outputs import write_csv, write_text
 from navsds.evaluation.metrics import coverage, min_displacement, negative_log_likelihood
+from navsds.evaluation.outputs import write_csv, write_text
 from navsds.evaluation.predictors import (
     ConditionalGMMPredictor,
     ConstantVelocityPredictor,

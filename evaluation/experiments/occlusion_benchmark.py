@@ -23,9 +23,9 @@ import numpy as np
 from tqdm import tqdm
 
 from navsds.datasets.types import Scene
-from navsds.evaluation.experiments.outputs import write_csv, write_text
 from navsds.evaluation.occlusion_baselines import SlotBeliefs, baseline_beliefs
 from navsds.evaluation.occlusion_metrics import METRICS, belief_scores, metric_value
+from navsds.evaluation.outputs import write_csv, write_text
 from navsds.evaluation.slot_figures import animate_slot_beliefs, plot_slot_beliefs
 from navsds.evaluation.slot_labels import agent_reports, occupancy_rate, scorable, slot_labels, with_prior_exists
 from navsds.inference.slot_filter import SlotFilter

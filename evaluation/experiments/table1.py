@@ -41,13 +41,13 @@ from tqdm import tqdm
 
 from navsds.datasets.selection import egocentric_selection, select_trajectories, train_test_split
 from navsds.datasets.types import Scene
-from navsds.evaluation.experiments.outputs import write_csv, write_text
 from navsds.evaluation.metrics import (
     displacement_error,
     hdr_mass,
     negative_log_likelihood,
     normalized_calibration_error,
 )
+from navsds.evaluation.outputs import write_csv, write_text
 from navsds.evaluation.plots import plot_ade_by_step, plot_calibration, plot_trajectory_fans
 from navsds.evaluation.predictors import (
     ConditionalGMMPredictor,
