@@ -1,59 +1,13 @@
-"""Inference comparison on one step of the scene model (issue 8; issue 7's SVI-with-enumeration item).
+"""The inference comparison on one step of the scene model (issue 8): the ``slots`` entry of
+:mod:`navsds.evaluation.compare`.
 
-``run_comparison("slots", train)`` (:mod:`navsds.evaluation.compare`) fits one step of
-:class:`~navsds.models.scene.SceneModel` — ego, N observed objects, M possibly hidden pedestrian slots
-(existence ``I_m``, Gaussian-sum component ``z_m``, position ``s_m``), L observation slots with their
-association ``c_l`` — given the step's prior :class:`~navsds.models.association.SlotPrior`. The sites
-are named by the model's scopes (e.g. ``scene/slots/state_0``); below they are named by their last part.
-
-The latent variables are the step's states, not global parameters. The discrete ones (``I_m``,
-``z_m``, ``c_l``) are enumerated everywhere (``TraceEnum_ELBO(max_plate_nesting=1)``, funsor for NUTS
-and the scores); the comparison is over the continuous pedestrian positions ``state_m`` [2]
-(metres), which exist for ``spread < 1`` only (``spread = 1`` makes the positions point masses on the
-Gauss-Hermite nodes: nothing continuous is left, and :func:`slots_spec` refuses it). Rows:
-
-- ``cavi``: :class:`~navsds.inference.guides.slots.SlotsGuide`, the paper's structured posterior
-  ``Q(I) Q(z, s | I) Q(c)`` with its closed-form ELBO. That ELBO is the model's only where the guide's
-  visibility approximations A1 / A2 are exact (spread = 1, no report near a shadow's edge); here
-  (spread < 1) ``loss_own`` (closed form, A1/A2) and ``neg_elbo_mc`` (numpyro's Trace_ELBO of
-  ``guide.bind(state)`` against the exact model) differ by what A1/A2 leave out.
-- ``svi_delta`` / ``svi_normal``: AutoDelta / AutoNormal over the positions with ``I``, ``z``, ``c``
-  summed out exactly by TraceEnum_ELBO; ``svi_lowrank``: AutoLowRankMultivariateNormal on the
-  collapsed model (see :mod:`~navsds.evaluation.compare`).
-- ``nuts``: NUTS over the positions, discrete sites enumerated (funsor).
-
-SVI and NUTS start at the slots' posterior means of CAVI's gated initialisation (as the mixtures'
-SVI starts at k-means): a report is a 5 cm-wide Gaussian, so from the prior mean a metre away its
-gradient is zero (the report reads as a false alarm) and nothing would move.
-
-Scores (the runner's, adapted): ``pointwise_log_likelihood`` is one item, log p(o_t | s) — the step's
-flags and reports (and the constant ego and object terms) given the positions, existence and
-association summed out — so ``log_evidence_is`` estimates log p(o_t) under the step's prior for every
-row on one scale. There is no held-out data for one step (``heldout_ll`` n/a). The task metric
-(``brier_exists``) is the existence Brier score ``mean_m (P(I_m = 1 | o_t) - y_m)^2`` over the valid
-slots against the truth ``y_m`` (``occupied``): for CAVI from its own ``Q(I_m)`` (the runner's
-``guide_task_metric`` hook), for the other rows from their draws of the positions,
-``P(I_m = 1 | o) ~ mean_s P(I_m = 1 | s_s, o)`` with the exact conditional
-(:func:`existence_probabilities`; a point estimate: the conditional at it). The IS weights of the CAVI
-row use log q(s | I, z) at the sampled (I, z) (the runner hides the discrete sites from the draws): an
-unbiased estimate of p(o) on the extended space (I, z, s), with more variance than the marginal q(s)
-would give.
-
-What the comparison shows (``tests/evaluation/test_compare_slots.py`` and the CLI's step):
-
-- the visibility ``v(s)`` is an indicator (a polygon test), so with no report near a slot its
-  likelihood is piecewise constant in s and the reparameterised gradient of SVI's ELBO is zero:
-  AutoNormal's q(s) stays the fit to the prior, blind to the negative evidence ("it should have been
-  seen where the region is in view"), and its P(I) is the prior's average of the conditional;
-- a report at a broad slot's edge makes the exact posterior bimodal: "the slot made it" (s within
-  5 cm of the report) against "a false alarm" (s anywhere in the slot's prior). CAVI's mean field
-  takes one mode, NUTS stays in the mode it starts in (every chain starts at the spec's start, so
-  r-hat does not see the other), the Gaussian SVI families sit between them; only the IS estimate
-  from a q that covers both would recover the exact evidence. The Brier score against the truth
-  rewards a confident posterior that happens to pick the true mode, so read it beside
-  ``log_evidence_is`` and k-hat.
-
-:func:`comparison_data` turns scenes into a step (what ``navsds compare --model slots`` runs).
+:func:`slots_spec` describes one step of :class:`~navsds.models.scene.SceneModel` given its prior
+:class:`~navsds.models.association.SlotPrior` to the comparison runner: the discrete sites (existence,
+component, association) enumerated everywhere, the comparison over the continuous positions (``spread <
+1``), CAVI (:class:`~navsds.inference.guides.slots.SlotsGuide`) beside SVI and NUTS, scored on
+``log p(o_t | s)`` and the existence Brier score. :func:`comparison_data` turns scenes into such a step
+(``navsds compare --model slots``). The rows, the scores and what the comparison shows:
+``docs/models/occlusion.rst``, "Inference algorithms compared on one step".
 """
 
 from __future__ import annotations
