@@ -24,8 +24,9 @@ class _UnscopedPlates(Messenger):
     density whose plates do not match is never contracted to a scalar.
 
     Each frame gets the name of the active plate at its dim, not its name cut at the last "/": a
-    plate may be named with a "/" itself (the scene model's ``pda/slots``, no ``scope``), and cutting
-    that breaks the match it is meant to restore."""
+    plate may be named with a "/" itself (a name written by hand, outside any ``scope``), and cutting
+    that breaks the match it is meant to restore. (Sub-models that nest under
+    :func:`~navsds.models.submodel.submodel_scope` leave their plates unrenamed and need none of this.)"""
 
     def process_message(self, msg: dict) -> None:
         if msg.get("cond_indep_stack"):

@@ -1,58 +1,13 @@
-"""Inference comparison on one step of the scene model (issue 8; issue 7's SVI-with-enumeration item).
+"""The inference comparison on one step of the scene model (issue 8): the ``slots`` entry of
+:mod:`navsds.evaluation.compare`.
 
-``run_comparison("slots", train)`` (:mod:`navsds.evaluation.compare`) fits one step of
-:class:`~navsds.models.scene.SceneModel` — ego, N observed objects, M possibly hidden pedestrian slots
-(existence ``I_m``, Gaussian-sum component ``z_m``, position ``s_m``), L observation slots with their
-association ``c_l`` — given the step's prior :class:`~navsds.models.association.SlotPrior`.
-
-The latent variables are the step's states, not global parameters. The discrete ones (``I_m``,
-``z_m``, ``c_l``) are enumerated everywhere (``TraceEnum_ELBO(max_plate_nesting=1)``, funsor for NUTS
-and the scores); the comparison is over the continuous pedestrian positions ``slots/state_m`` [2]
-(metres), which exist for ``spread < 1`` only (``spread = 1`` makes the positions point masses on the
-Gauss-Hermite nodes: nothing continuous is left, and :func:`slots_spec` refuses it). Rows:
-
-- ``cavi``: :class:`~navsds.inference.guides.slots.SlotsGuide`, the paper's structured posterior
-  ``Q(I) Q(z, s | I) Q(c)`` with its closed-form ELBO. That ELBO is the model's only where the guide's
-  visibility approximations A1 / A2 are exact (spread = 1, no report near a shadow's edge); here
-  (spread < 1) ``loss_own`` (closed form, A1/A2) and ``neg_elbo_mc`` (numpyro's Trace_ELBO of
-  ``guide.bind(state)`` against the exact model) differ by what A1/A2 leave out.
-- ``svi_delta`` / ``svi_normal``: AutoDelta / AutoNormal over the positions with ``I``, ``z``, ``c``
-  summed out exactly by TraceEnum_ELBO; ``svi_lowrank``: AutoLowRankMultivariateNormal on the
-  collapsed model (see :mod:`~navsds.evaluation.compare`).
-- ``nuts``: NUTS over the positions, discrete sites enumerated (funsor).
-
-SVI and NUTS start at the slots' posterior means of CAVI's gated initialisation (as the mixtures'
-SVI starts at k-means): a report is a 5 cm-wide Gaussian, so from the prior mean a metre away its
-gradient is zero (the report reads as a false alarm) and nothing would move.
-
-Scores (the runner's, adapted): ``pointwise_log_likelihood`` is one item, log p(o_t | s) — the step's
-flags and reports (and the constant ego and object terms) given the positions, existence and
-association summed out — so ``log_evidence_is`` estimates log p(o_t) under the step's prior for every
-row on one scale. There is no held-out data for one step (``heldout_ll`` n/a). The task metric
-(``brier_exists``) is the existence Brier score ``mean_m (P(I_m = 1 | o_t) - y_m)^2`` over the valid
-slots against the truth ``y_m`` (``occupied``): for CAVI from its own ``Q(I_m)`` (the runner's
-``guide_task_metric`` hook), for the other rows from their draws of the positions,
-``P(I_m = 1 | o) ~ mean_s P(I_m = 1 | s_s, o)`` with the exact conditional
-(:func:`existence_probabilities`; a point estimate: the conditional at it). The IS weights of the CAVI
-row use log q(s | I, z) at the sampled (I, z) (the runner hides the discrete sites from the draws): an
-unbiased estimate of p(o) on the extended space (I, z, s), with more variance than the marginal q(s)
-would give.
-
-What the comparison shows (``tests/evaluation/test_compare_slots.py`` and the CLI's step):
-
-- the visibility ``v(s)`` is an indicator (a polygon test), so with no report near a slot its
-  likelihood is piecewise constant in s and the reparameterised gradient of SVI's ELBO is zero:
-  AutoNormal's q(s) stays the fit to the prior, blind to the negative evidence ("it should have been
-  seen where the region is in view"), and its P(I) is the prior's average of the conditional;
-- a report at a broad slot's edge makes the exact posterior bimodal: "the slot made it" (s within
-  5 cm of the report) against "a false alarm" (s anywhere in the slot's prior). CAVI's mean field
-  takes one mode, NUTS stays in the mode it starts in (every chain starts at the spec's start, so
-  r-hat does not see the other), the Gaussian SVI families sit between them; only the IS estimate
-  from a q that covers both would recover the exact evidence. The Brier score against the truth
-  rewards a confident posterior that happens to pick the true mode, so read it beside
-  ``log_evidence_is`` and k-hat.
-
-:func:`comparison_data` turns scenes into a step (what ``navsds compare --model slots`` runs).
+:func:`slots_spec` describes one step of :class:`~navsds.models.scene.SceneModel` given its prior
+:class:`~navsds.models.association.SlotPrior` to the comparison runner: the discrete sites (existence,
+component, association) enumerated everywhere, the comparison over the continuous positions (``spread <
+1``), CAVI (:class:`~navsds.inference.guides.slots.SlotsGuide`) beside SVI and NUTS, scored on
+``log p(o_t | s)`` and the existence Brier score. :func:`comparison_data` turns scenes into such a step
+(``navsds compare --model slots``). The rows, the scores and what the comparison shows:
+``docs/models/occlusion.rst``, "Inference algorithms compared on one step".
 """
 
 from __future__ import annotations
@@ -66,15 +21,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import numpyro.distributions as dist
+from numpyro import handlers
 
 from navsds.datasets.types import Scene
-from navsds.evaluation.compare import ModelSpec, register_model
-from navsds.evaluation.experiments.occlusion import slot_labels
+from navsds.evaluation.compare.registry import ModelSpec, register_model
+from navsds.evaluation.slot_labels import slot_labels
 from navsds.inference.guides.slots import SlotsGuide, SlotsQState, posterior
 from navsds.inference.slot_filter import SlotBelief, SlotFilter
 from navsds.models.association import PDA, PedestrianSlots, SlotPrior
 from navsds.models.scene import SceneInputs, SceneModel, StepInputs
-from navsds.models.visibility import points_hidden
 from navsds.numerics.constants import is_possible
 
 #: The comparison's default scene model: the 2 closest objects, one slot per occlusion region (M = L = 2).
@@ -101,14 +56,21 @@ def comparison_model(
     return SceneModel(slots, num_objects=num_objects)
 
 
-def _site_names(model: SceneModel) -> tuple[list[str], list[str]]:
-    """(continuous position sites, discrete enumerated sites) of one step of ``model``."""
-    slots, m = model.pedestrians, model.num_slots
-    states = [f"{slots.name}/state_{j}" for j in range(m)]
-    discrete = [f"{slots.name}/exists_{j}" for j in range(m)] + [f"{slots.name}/component_{j}" for j in range(m)]
-    if m > 1:  # one slot: the association is certain and the model emits no site
-        discrete.append(f"{slots.association.name}/assoc")
-    return states, discrete
+def _site_names(model: SceneModel, inputs: StepInputs, prior: SlotPrior) -> tuple[list[str], list[str]]:
+    """(continuous position sites ``.../state_m`` in slot order, discrete enumerated sites) of one step
+    of ``model``, as its scopes name them (read from an abstract trace: no compile)."""
+    names: dict[str, bool] = {}
+
+    def record(key: jax.Array) -> int:
+        trace = handlers.trace(handlers.seed(model, key)).get_trace(inputs, prior)
+        for name, site in trace.items():
+            if site["type"] == "sample" and not site["is_observed"]:
+                names[name] = site["infer"].get("enumerate") == "parallel"
+        return 0
+
+    jax.eval_shape(record, jax.random.PRNGKey(0))
+    states = [name for name, discrete in names.items() if not discrete]
+    return states, [name for name, discrete in names.items() if discrete]
 
 
 def _configurations(m: int) -> np.ndarray:
@@ -123,7 +85,7 @@ def existence_log_joint(model: SceneModel, positions: jax.Array, inputs: StepInp
     mixtures ``prod_l sum_m (1/M) g(o_l | I_m, s_m)``), so its logsumexp is log p(o_t | s)."""
     pda = model.pedestrians.association
     m = positions.shape[0]
-    visible = ~points_hidden(model.polygons(inputs), positions)  # [M]
+    visible = ~model.visibility.hidden(model.visibility_field(inputs), positions)  # [M]
     configs = jnp.asarray(_configurations(m))
     pair = pda.slot_log_likelihood(inputs.flag, inputs.obs, inputs.ego, configs & visible[None], positions)  # [C, L, M]
     obs = jnp.sum(jax.nn.logsumexp(pair, axis=-1) - jnp.log(m), axis=-1)  # [C]
@@ -136,8 +98,8 @@ def existence_probabilities(
     model: SceneModel, draws: Mapping[str, jax.Array], inputs: StepInputs, prior: SlotPrior
 ) -> jax.Array:
     """[M] P(I_m = 1 | o_t) ~ mean_s P(I_m = 1 | s_s, o_t) from position draws ``draws``
-    (``slots/state_m`` -> [S, 2]): each draw's exact conditional, averaged (Rao-Blackwellised)."""
-    states, _ = _site_names(model)
+    (``.../state_m`` -> [S, 2]): each draw's exact conditional, averaged (Rao-Blackwellised)."""
+    states, _ = _site_names(model, inputs, prior)
     pos = jnp.stack([jnp.asarray(draws[name]) for name in states], axis=1)  # [S, M, 2]
     configs = jnp.asarray(_configurations(len(states)), pos.dtype)
 
@@ -210,7 +172,7 @@ def slots_spec(
     guide = SlotsGuide(model)
     guide.check_input(inputs, prior)
     m, l_slots, k = model.num_slots, model.num_obs_slots, model.pedestrians.num_components
-    states, discrete = _site_names(model)
+    states, discrete = _site_names(model, inputs, prior)
     valid = np.asarray(is_possible(prior.logit_exists))  # padding slots (no region) never exist: not scored
     if occupied is not None:
         occupied = np.asarray(occupied, bool)
