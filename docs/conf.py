@@ -116,7 +116,7 @@ def _napoleon_except_data(app, what, name, obj, options, lines):
 def _factory_defaults(app, what, name, obj, options, signature, return_annotation):
     # A dataclass field with a default_factory shows as "= <factory>", which is no Python
     # expression: Sphinx then cannot parse the signature and splits it at every comma
-    # ("dict[str", "int]"). Show the factory call instead, e.g. "= Transitions()" ("..." for a lambda).
+    # ("dict[str", "int]"). Show the factory call instead, e.g. "= RecurrentTransitions()" ("..." for a lambda).
     if what != "class" or not signature or "<factory>" not in signature or not dataclasses.is_dataclass(obj):
         return None
     for f in dataclasses.fields(obj):

@@ -1,28 +1,12 @@
-"""Single-pedestrian occlusion reasoning (the paper's first model, the Engstrom et al. 2024 setting).
-
-Generative model over ``T`` steps, one possibly hidden pedestrian:
-
-- existence ``I ~ Bernoulli(prior_exists)``, constant over the episode (enumerated);
-- pedestrian position ``s_t`` on a fixed grid of ``G`` candidate positions (:class:`PositionGrid`):
-  ``s_0`` uniform over the cells hidden from the ego at step 0 (where a pedestrian nobody has seen can
-  be) or over the whole grid, then a Gaussian random walk of ``walk_std`` metres per step, truncated
-  to the grid (enumerated, Markov);
-- ego position ``e_t ~ N(e_{t-1} + u_t dt, ego_std^2)`` from its own actions ``u_t`` (velocities);
-- visibility ``v_t(s)``: the detection probability of a visibility sub-model
-  (:class:`~navsds.models.visibility.Visibility`; ``not hidden(e_t, occluders_t, s)`` for a geometric
-  rule, a Bernoulli site ``visible_t`` for one that answers a probability);
-- observation flag ``o^I_t ~ Bernoulli(p_detect)`` when ``I = 1`` and ``v_t(s_t)``, else
-  ``Bernoulli(p_false)`` (the paper's ``o^I = I v`` with the two error rates as parameters, so that a
-  log-space belief never meets log 0);
-- continuous observation ``o^ped_t ~ N(s_t, obs_std^2)`` when ``o^I_t = 1``, ``N(padding, obs_std^2)``
-  otherwise (a narrow Gaussian of width ``obs_std`` stands in for the Dirac delta).
+"""Single-pedestrian occlusion reasoning (the paper's first model, the Engstrom et al. 2024 setting):
+one possibly hidden pedestrian with an existence variable, on a grid of candidate positions, seen
+through a visibility sub-model.
 
 Why a grid: the visibility indicator is neither smooth nor Gaussian, so no parametric family keeps
-``p(s | o)`` exact; on a grid (a point-mass filter) every cell's visibility is evaluated exactly, and
-the posterior over (I, s) is exact up to the grid's resolution. The pure functions here
-(:meth:`SinglePedestrian.visible_cells`, :meth:`SinglePedestrian.cell_log_likelihoods`,
-:meth:`SinglePedestrian.log_initial`, the separable transition :meth:`SinglePedestrian.log_walk_kernels`)
-are shared by the NumPyro model, the CAVI guide and the online filter.
+``p(s | o)`` exact; on a grid every cell's visibility is evaluated exactly, and the posterior over
+(I, s) is exact up to the grid's resolution. The generative model and its terms are in
+``docs/models/occlusion.rst``; the pure functions here are shared by the NumPyro model, the CAVI
+guide and the online filter.
 """
 
 from __future__ import annotations

@@ -1,19 +1,13 @@
 """Random draws made over one flat axis and reshaped: the same values as ``jax.random``'s, compiled
 several times faster.
 
-On CPU, JAX lowers the threefry hash behind every draw to a loop that XLA compiles as one kernel per
-distinct shape of random bits, and that kernel compiles ~4x slower for a multi-dimensional shape
-than for a flat one (measured: ~0.8 s for a [10, 4] uniform draw against ~0.2 s for [40]; ~1.3 s
-against ~0.2 s for the [300, 4, 91, 4] draws of the Laplace-EM benchmark), at the same run time.
-The threefry counters are the flat index of each element, so a flat draw reshaped is the very draw
-``jax.random`` makes for the shape (the tests check it value for value).
-
-Small draws (keys split, a few uniforms) are also made at one common size, ``SMALL_DRAW`` values,
-and cut to the size asked for: with JAX's default partitionable threefry the i-th value of a draw
-does not depend on the draw's size, so the prefix is the very draw of the smaller size, and every
-small draw in a program is then one loop that XLA compiles once, where each distinct size was a
-kernel of its own (0.15-0.8 s each on a 2-core host; six of them in the rSLDS fit). With the
-legacy non-partitionable threefry, or another PRNG, draws are made at their own size.
+Why: on CPU, XLA compiles the threefry hash behind every draw as one kernel per distinct shape of
+random bits, and a multi-dimensional shape compiles several times slower than a flat one, at the
+same run time (figures in ``bench/README.md``). The threefry counters are the flat index of each
+element, so a flat draw reshaped is the very draw ``jax.random`` makes for the shape (tested value
+for value). Small draws (key splits, a few uniforms) are made at one common size, ``SMALL_DRAW``, and
+cut: with JAX's default partitionable threefry a draw's i-th value does not depend on its size, so
+every small draw in a program is one loop compiled once. With another PRNG, draws keep their size.
 """
 
 from __future__ import annotations

@@ -1,18 +1,12 @@
 """L-BFGS minimisation with a backtracking (Armijo) line search, written as one loop with one
-evaluation of the loss and its gradient.
+evaluation of the loss and its gradient per iteration.
 
-Why not ``optax.lbfgs``: inside a compiled program every distinct fused kernel costs XLA:CPU a
-compile of its own (~10-30 ms), and optax's L-BFGS with its line search traces the loss and gradient
-twice (once for the step's first point, once inside the line search) beside its memory scatter and
-bookkeeping, ~90 distinct kernels in the rSLDS recurrence M-step. Here every loop iteration evaluates
-the loss and gradient once, at a trial point, and then either accepts it (a new L-BFGS step) or
-shortens the step: the loss is compiled once, and the first iteration's trial point is the start.
-
-For the convex objectives this library minimises (the recurrence M-step: a log-sum-exp of linear
-functions plus a Gaussian prior) the curvature pair of an accepted step has ``s.y > 0``, so the
-Armijo condition is enough and a strong-Wolfe search is not needed; a pair with ``s.y`` not
-positive (possible on a non-convex loss) is skipped, which keeps the inverse-Hessian estimate
-positive definite.
+Why not ``optax.lbfgs``: inside a compiled program every distinct fused kernel costs XLA:CPU a compile
+of its own, and optax's L-BFGS traces the loss and gradient twice (the step's first point and the line
+search) beside its bookkeeping. Here each iteration evaluates the loss once, at a trial point, then
+accepts it or shortens the step. For the convex objectives it serves (the recurrence M-step) the
+Armijo condition suffices; a curvature pair with ``s.y <= 0`` (possible on a non-convex loss, e.g. a
+dynamics part's generic M-step) is skipped, which keeps the inverse-Hessian estimate positive definite.
 """
 
 from __future__ import annotations
