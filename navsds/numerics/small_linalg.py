@@ -131,18 +131,6 @@ def vector_lower_transpose_solve(factor: jax.Array, b: jax.Array) -> jax.Array:
     return lower_transpose_solve(factor, b[..., None])[..., 0]
 
 
-__all__ = [
-    "MAX_UNROLLED",
-    "cholesky",
-    "cholesky_inverse",
-    "lower_inverse",
-    "lower_solve",
-    "lower_transpose_solve",
-    "matmul",
-    "matvec",
-    "vector_lower_solve",
-    "vector_lower_transpose_solve",
-]
 
 
 def chol2(a: jax.Array) -> jax.Array:
@@ -160,3 +148,19 @@ def inv2(a: jax.Array) -> tuple[jax.Array, jax.Array]:
     det = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
     adj = jnp.stack([jnp.stack([a[..., 1, 1], -a[..., 0, 1]], -1), jnp.stack([-a[..., 1, 0], a[..., 0, 0]], -1)], -2)
     return adj / det[..., None, None], det
+
+
+__all__ = [
+    "MAX_UNROLLED",
+    "chol2",
+    "cholesky",
+    "cholesky_inverse",
+    "inv2",
+    "lower_inverse",
+    "lower_solve",
+    "lower_transpose_solve",
+    "matmul",
+    "matvec",
+    "vector_lower_solve",
+    "vector_lower_transpose_solve",
+]
