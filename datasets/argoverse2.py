@@ -139,7 +139,8 @@ _GAP_WARNING = 1.5
 
 
 def _is_log(path: Path) -> bool:
-    return (path / ANNOTATIONS_FILE).is_file() and (path / POSES_FILE).is_file()
+    # either table makes a sensor log: one without the other is a broken log, refused on reading
+    return (path / ANNOTATIONS_FILE).is_file() or (path / POSES_FILE).is_file()
 
 
 def _is_scenario_file(path: Path) -> bool:
@@ -147,7 +148,11 @@ def _is_scenario_file(path: Path) -> bool:
 
 
 def is_source(path: Path) -> bool:
-    """Whether ``path`` is an AV2 scenario folder or file, or an AV2 sensor-log folder."""
+    """Whether ``path`` looks like an AV2 source: a ``scenario_*.parquet`` file, a folder holding one,
+    or a sensor-log folder (holding ``annotations.feather`` or ``city_SE3_egovehicle.feather``).
+
+    By name alone: a log missing one of its tables, or an unreadable table, is refused on reading.
+    """
     path = Path(path)
     if path.is_file():
         return _is_scenario_file(path)
@@ -156,12 +161,25 @@ def is_source(path: Path) -> bool:
     return False
 
 
+def companion(path: Path) -> str | None:
+    """Why ``path`` is an AV2 file that is read only with its source (a map archive, a log's
+    table), or None."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    if path.name.startswith("log_map_archive_") and path.suffix == ".json":
+        return "an AV2 map archive, read with its scenario or sensor-log folder"
+    if path.name in (ANNOTATIONS_FILE, POSES_FILE):
+        return "an AV2 sensor-log table, read with its log folder"
+    return None
+
+
 def read_source(path: Path) -> Iterator[Scene]:
     """The scene(s) of an AV2 source: one per ``scenario_*.parquet``, or the sensor log.
 
     Raises:
-        DataError: malformed input (see :func:`read_scenario`, :func:`read_sensor_log`).
-        ValueError: ``path`` is not an AV2 source.
+        DataError: malformed input (see :func:`read_scenario`, :func:`read_sensor_log`), or ``path``
+            is not an AV2 source.
     """
     path = Path(path)
     if path.is_file() and _is_scenario_file(path):
@@ -172,7 +190,7 @@ def read_source(path: Path) -> Iterator[Scene]:
         for file in sorted(path.glob("scenario_*.parquet")):
             yield read_scenario(file)
     else:
-        raise ValueError(f"{path} is not an Argoverse 2 scenario or sensor log")
+        raise DataError(path, "not an Argoverse 2 scenario (scenario_*.parquet) or sensor-log folder")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -458,6 +476,9 @@ def read_sensor_log(folder: Path) -> Scene:
     folder = Path(folder)
     ann_path = folder / ANNOTATIONS_FILE
     pose_path = folder / POSES_FILE
+    for table in (ann_path, pose_path):
+        if not table.is_file():
+            raise DataError(folder, f"sensor log without {table.name} (it needs {ANNOTATIONS_FILE} and {POSES_FILE})")
     ann = _read_table(ann_path, ANNOTATION_COLUMNS)
     poses = _read_table(pose_path, POSE_COLUMNS)
     if ann.num_rows == 0:

@@ -25,10 +25,12 @@ class DataError(ValueError):
         self.record = record
         self.field = field
         self.problem = problem
-        parts = [self.file]
+        parts = []
         if record is not None:
             parts.append(f"record {record}")
         if field is not None:
             parts.append(f"field {field!r}")
         parts.append(problem)
-        super().__init__(": ".join(parts))
+        #: The message without the file: ``record <record>: field <field>: <problem>``.
+        self.detail = ": ".join(parts)
+        super().__init__(f"{self.file}: {self.detail}")

@@ -28,37 +28,15 @@ SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
 SPLITS = ("train", "val", "test")
 
 
-def _first_line(path: Path) -> str | None:
-    try:
-        with path.open("rb") as f:
-            head = f.read(4096)
-    except OSError:
-        return None
-    try:
-        return head.decode("utf-8").splitlines()[0] if head else None
-    except (UnicodeDecodeError, IndexError):
-        return None
-
-
 def is_source(path: Path) -> bool:
-    """Whether ``path`` is an ETH/UCY text file: a ``.txt`` whose first line is 4 numbers.
+    """Whether ``path`` looks like an ETH/UCY text file: a regular ``*.txt`` file.
 
-    Reads at most 4 KiB, so a README or any other text file is turned down cheaply.
+    By name alone (documentation such as ``README.txt`` is passed over by the rule of
+    :func:`navsds.datasets.sources.pass_over_reason`): a ``.txt`` that is empty or not four numbers
+    a row is claimed all the same and refused by :func:`read_source` with the line that fails.
     """
     path = Path(path)
-    if path.suffix.lower() != ".txt" or not path.is_file():
-        return False
-    line = _first_line(path)
-    if line is None:
-        return False
-    parts = line.split()
-    if len(parts) != 4:
-        return False
-    try:
-        [float(p) for p in parts]
-    except ValueError:
-        return False
-    return True
+    return path.suffix.lower() == ".txt" and path.is_file()
 
 
 def _parse_rows(path: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -91,23 +91,20 @@ def restricted_load(path: str | os.PathLike[str]) -> object:
 
 
 def is_source(path: Path) -> bool:
-    """Whether ``path`` is a ScenarioNet scenario pickle: a ``.pkl`` file starting with a pickle
-    protocol header, other than the index files ``dataset_summary.pkl`` / ``dataset_mapping.pkl``.
+    """Whether ``path`` looks like a ScenarioNet scenario: a regular ``*.pkl`` file other than the
+    index files ``dataset_summary.pkl`` / ``dataset_mapping.pkl``.
 
-    The scenario dict's keys are not checked here: the per-track summaries stored before
-    ``tracks`` can run to megabytes, so only :func:`read_source` can tell.
+    By name alone: a pickle that is truncated, of another kind or refused by the restricted
+    unpickler is claimed all the same and fails in :func:`read_source` with its reason.
     """
     path = Path(path)
-    if path.suffix.lower() != ".pkl" or path.name in INDEX_FILES:
-        return False
-    try:
-        if not path.is_file():
-            return False
-        with path.open("rb") as fh:
-            head = fh.read(2)
-    except OSError:
-        return False
-    return len(head) == 2 and head[0] == pickle.PROTO[0] and head[1] >= 2
+    return path.suffix.lower() == ".pkl" and path.name not in INDEX_FILES and path.is_file()
+
+
+def companion(path: Path) -> str | None:
+    """Why ``path`` is a ScenarioNet file that is not a scene (an index file), or None."""
+    path = Path(path)
+    return "a ScenarioNet index file" if path.name in INDEX_FILES and path.is_file() else None
 
 
 def read_source(path: Path) -> Iterator[Scene]:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from navsds.datasets import DataError, ethucy, iter_scenes
-from navsds.datasets.sources import detect_format
+from navsds.datasets.sources import detect_format, pass_over_reason
 
 # ---------------------------------------------------------------------------------------------
 # Helpers
@@ -289,14 +289,21 @@ def test_read_source_skips_blank_lines_and_accepts_spaces(tmp_path):
     assert tracks.valid.tolist() == [[True, True]]
 
 
-def test_is_source(tmp_path):
+def test_a_txt_file_looks_like_eth_ucy_data_by_its_name_alone(tmp_path):
     assert ethucy.is_source(write(tmp_path, "0\t1.0\t1.5\t2.5\n"))
     assert ethucy.is_source(write(tmp_path, "0 1 1.5 2.5\n", "spaces.txt"))
-    assert not ethucy.is_source(write(tmp_path, "# ETH/UCY\nsome text\n", "README.txt"))
-    assert not ethucy.is_source(write(tmp_path, "0\t1.0\t1.5\n", "three.txt"))
     assert not ethucy.is_source(write(tmp_path, "0\t1.0\t1.5\t2.5\n", "data.csv"))
-    assert not ethucy.is_source(write(tmp_path, "", "empty.txt"))
     assert not ethucy.is_source(tmp_path)
+    # documentation is passed over by the sources' rule, before any format is asked
+    readme = write(tmp_path, "# ETH/UCY\nsome text\n", "README.txt")
+    assert detect_format(readme) is None and pass_over_reason(readme) == "documentation"
+    # a .txt that is not four numbers a row is data that fails, naming the line: never passed over
+    for text, name, record in (("0\t1.0\t1.5\n", "three.txt", 1), ("", "empty.txt", None)):
+        path = write(tmp_path, text, name)
+        assert ethucy.is_source(path) and detect_format(path) == "ethucy"
+        with pytest.raises(DataError) as info:
+            list(iter_scenes(path))
+        assert (info.value.file, info.value.record) == (str(path), record)
 
 
 def test_sequence_windows_jump_gaps_of_empty_frames(tmp_path):
