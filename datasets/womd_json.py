@@ -1,6 +1,7 @@
-"""Waymo Open Motion Dataset scenarios as converted to JSON by GPUDrive (one scenario per file); the
--10000 sentinel of invalid steps becomes the mask, and is refused at a step marked valid
-(:doc:`/data`)."""
+"""Waymo Open Motion Dataset scenarios as JSON, one scenario per file, in either of two public layouts
+told apart by their fields: GPUDrive's (``scenario_id``, ``metadata``; headings in radians) and
+Nocturne's (``name``, ``objects``, ``roads``; headings in degrees, no track ids, no ego). The -10000
+sentinel of invalid steps becomes the mask, and is refused at a step marked valid (:doc:`/data`)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import numpy as np
 from navsds.datasets.errors import DataError
 from navsds.datasets.types import MapFeature, Scene, make_tracks
 
-# GPUDrive converts WOMD: the same 10 Hz grid (DT), and WOMD's ObjectType names (KNOWN_TYPES)
+# Both convert WOMD: the same 10 Hz grid (DT), and WOMD's ObjectType names (KNOWN_TYPES)
 from navsds.datasets.womd import DT, KNOWN_TYPES
 
 logger = logging.getLogger(__name__)
@@ -23,68 +24,101 @@ logger = logging.getLogger(__name__)
 #: WOMD's "current" step: 1.1 s of history (steps 0..10), 8 s of future.
 CURRENT_INDEX = 10
 
-#: Value GPUDrive writes into position / velocity / heading at invalid steps.
+#: Value GPUDrive and Nocturne write into position / velocity / heading at invalid steps.
 SENTINEL = -10000.0
 
-#: Bytes read by :func:`is_source` to recognise a scenario without parsing the whole file.
-_SNIFF_BYTES = 4096
+#: The layouts read, and the fields that make each (the error for any other JSON lists them).
+LAYOUTS = {
+    "GPUDrive": "scenario_id, objects, roads, metadata (sdc_track_index, tracks_to_predict); headings in radians",
+    "Nocturne": "objects and roads without scenario_id or metadata (name, tl_states); headings in degrees, "
+    "no track ids, no ego unless one object has is_av",
+}
 
 
 def is_source(path: Path) -> bool:
-    """Whether ``path`` is a GPUDrive scenario JSON file.
+    """Whether ``path`` looks like a WOMD JSON scenario: a regular ``*.json`` file, other than an
+    Argoverse 2 map archive (``log_map_archive_*.json``, read with its AV2 scenario).
 
-    Cheap: looks at the suffix and at the first few KB for the ``"objects"`` key, which GPUDrive
-    writes right after ``name`` and ``scenario_id``. Argoverse 2 map files
-    (``log_map_archive_*.json``) are refused by name as well, since they are JSON too.
+    By name alone: which layout the file holds (GPUDrive or Nocturne), and whether it is well formed,
+    :func:`read_source` decides, so a broken or empty file is refused with its reason instead of
+    being passed over as not data.
     """
     path = Path(path)
-    if path.suffix.lower() != ".json" or path.name.startswith("log_map_archive_"):
-        return False
-    try:
-        if not path.is_file():
-            return False
-        with path.open("rb") as fh:
-            head = fh.read(_SNIFF_BYTES)
-    except OSError:
-        return False
-    return head.lstrip().startswith(b"{") and b'"objects"' in head
+    return path.suffix.lower() == ".json" and not path.name.startswith("log_map_archive_") and path.is_file()
+
+
+def layout_of(path: Path, data: Mapping[str, Any]) -> str:
+    """The layout of a parsed scenario file, by its top-level fields: "GPUDrive" when it has
+    ``scenario_id`` or ``metadata``, else "Nocturne" when it has ``objects`` and ``roads``.
+
+    Raises:
+        DataError: neither, naming the keys the file has and the layouts read.
+    """
+    if "scenario_id" in data or "metadata" in data:
+        return "GPUDrive"
+    if "objects" in data and "roads" in data:
+        return "Nocturne"
+    keys = sorted(str(k) for k in data)
+    shown = ", ".join(keys[:8]) + (", ..." if len(keys) > 8 else "")
+    read = "; ".join(f"{name}: {fields}" for name, fields in LAYOUTS.items())
+    raise DataError(path, f"not a WOMD JSON layout read here (top-level keys: {shown or 'none'}); layouts read: {read}")
 
 
 def read_source(path: Path) -> Iterator[Scene]:
-    """The one scenario in a GPUDrive JSON file.
+    """The one scenario in a WOMD JSON file, GPUDrive or Nocturne layout (:func:`layout_of`).
 
     Yields a :class:`Scene` with ``A`` objects over ``T`` steps (91 in WOMD training / validation):
     positions [A, T, 2] m (z dropped), velocities [A, T, 2] m/s, headings [A, T] rad, extents
-    [A, T, 3] m (length, width, height, constant per object), types, ids (WOMD track ids), the
-    SDC as ``ego_index``, ``tracks_to_predict`` as ``predict``, dt 0.1 s, current step 10, and the
-    ``roads`` as map polylines [n, 2] m.
+    [A, T, 3] m (length, width, height, constant per object), types, dt 0.1 s, current step 10, and
+    the ``roads`` as map polylines [n, 2] m. GPUDrive: ids are the WOMD track ids, the SDC is
+    ``ego_index``, ``tracks_to_predict`` is ``predict``, the id is ``scenario_id``. Nocturne (no
+    such fields): ids are the objects' indices in the file ("0", "1", ...) unless every object has
+    an ``id``; headings are converted from degrees; height is 0 (unknown) where absent; the ego is
+    the one object with ``is_av`` true, else None (never guessed); nothing to predict; the id is
+    ``name`` (the converter's file name), else the file name; road ids are their indices.
 
     Raises:
-        DataError: malformed JSON (with json's line and column), a missing field (naming the
-            object index as record), a sentinel or NaN at a valid step, an unknown type, no objects.
+        DataError: an empty file or malformed JSON (with json's line and column), a layout that is
+            neither (naming both), a missing field (naming the object index as record), a sentinel
+            or NaN at a valid step, an unknown type, no objects.
     """
     path = Path(path)
     data = _parse(path)
-    scenario_id = _require(path, data, "scenario_id", None)
+    layout = layout_of(path, data)
+    nocturne = layout == "Nocturne"
+    if nocturne:
+        name = data.get("name")
+        scenario_id = name if isinstance(name, str) and name else path.name
+        metadata: Mapping[str, Any] = {}
+    else:
+        scenario_id = _require(path, data, "scenario_id", None)
+        metadata = _require(path, data, "metadata", None)
+        if not isinstance(metadata, Mapping):
+            raise DataError(path, "expected an object", field="metadata")
     objects = _require(path, data, "objects", None)
     if not isinstance(objects, list):
         raise DataError(path, f"expected a list of objects, got {type(objects).__name__}", field="objects")
     if not objects:
         raise DataError(path, "scenario has no objects", field="objects")
-    metadata = _require(path, data, "metadata", None)
-    if not isinstance(metadata, Mapping):
-        raise DataError(path, "expected an object", field="metadata")
 
-    columns = _object_columns(path, objects)
+    columns = _object_columns(path, objects, nocturne=nocturne)
     valid = columns["valid"]
     a, t = valid.shape
-    for name in ("position", "velocity", "heading"):
-        _check_valid_steps(path, name, columns[name], valid)
-
-    sdc = _require(path, metadata, "sdc_track_index", None, prefix="metadata.")
-    if not _is_int(sdc) or not 0 <= sdc < a:
-        raise DataError(path, f"expected an object index in 0..{a - 1}, got {sdc!r}", field="metadata.sdc_track_index")
-    predict = _predict_mask(path, metadata, a)
+    for field in ("position", "velocity", "heading"):
+        _check_valid_steps(path, field, columns[field], valid)
+    if nocturne:
+        # Nocturne's converter writes math.degrees(heading); the sentinel at invalid steps stays as is
+        columns["heading"] = np.where(valid, np.deg2rad(columns["heading"]), 0.0)
+        ego = _nocturne_ego(path, objects)
+        predict = np.zeros(a, dtype=bool)
+    else:
+        sdc = _require(path, metadata, "sdc_track_index", None, prefix="metadata.")
+        if not _is_int(sdc) or not 0 <= sdc < a:
+            raise DataError(
+                path, f"expected an object index in 0..{a - 1}, got {sdc!r}", field="metadata.sdc_track_index"
+            )
+        ego = int(sdc)
+        predict = _predict_mask(path, metadata, a)
 
     tracks = make_tracks(
         source=path,
@@ -97,13 +131,22 @@ def read_source(path: Path) -> Iterator[Scene]:
         velocities=columns["velocity"],
         headings=columns["heading"],
         extents=columns["extent"],
-        ego_index=int(sdc),
+        ego_index=ego,
         predict=predict,
         known_types=KNOWN_TYPES,
     )
     roads = _require(path, data, "roads", None)
-    features = _map_features(path, roads)
-    logger.debug("%s: scenario %s, %d objects x %d steps, %d road features", path, scenario_id, a, t, len(features))
+    features = _map_features(path, roads, ids_optional=nocturne)
+    logger.debug(
+        "%s: %s scenario %s, %d objects x %d steps, %d road features%s",
+        path,
+        layout,
+        scenario_id,
+        a,
+        t,
+        len(features),
+        "" if ego is not None else ", no ego",
+    )
     yield Scene(
         id=str(scenario_id),
         tracks=tracks,
@@ -113,10 +156,28 @@ def read_source(path: Path) -> Iterator[Scene]:
     )
 
 
+def _nocturne_ego(path: Path, objects: Sequence[Any]) -> int | None:
+    """The one object flagged ``is_av`` (a field later Nocturne loaders read), else None."""
+    flags = [obj.get("is_av", False) for obj in objects]  # objects are mappings: _object_columns checked
+    bad = [i for i, f in enumerate(flags) if not isinstance(f, bool)]
+    if bad:
+        raise DataError(path, f"expected true or false, got {flags[bad[0]]!r}", record=bad[0], field="is_av")
+    hits = [i for i, f in enumerate(flags) if f]
+    if len(hits) > 1:
+        raise DataError(path, f"{len(hits)} objects flagged as the ego (objects {hits[:5]})", field="is_av")
+    return hits[0] if hits else None
+
+
 def _parse(path: Path) -> Mapping[str, Any]:
     try:
         with path.open("rb") as fh:
-            data = json.load(fh)
+            raw = fh.read()
+    except OSError as exc:
+        raise DataError(path, f"cannot read: {exc.strerror or exc}") from exc
+    if not raw.strip():
+        raise DataError(path, "empty file: no JSON scenario")
+    try:
+        data = json.loads(raw)
     except json.JSONDecodeError as exc:
         raise DataError(path, f"malformed JSON: {exc.msg} at line {exc.lineno}, column {exc.colno}") from exc
     except UnicodeDecodeError as exc:
@@ -162,9 +223,11 @@ def _steps(path: Path, record: int, name: str, seq: Any, keys: tuple[str, ...] |
         ) from None
 
 
-def _object_columns(path: Path, objects: Sequence[Any]) -> dict[str, np.ndarray]:
+def _object_columns(path: Path, objects: Sequence[Any], nocturne: bool = False) -> dict[str, np.ndarray]:
     """Per-object fields stacked into arrays: valid [A, T], position / velocity [A, T, 2],
-    heading [A, T], extent [A, 3], type [A], id [A]. ``T`` is the first object's step count."""
+    heading [A, T] (as written: degrees in Nocturne's layout), extent [A, 3], type [A], id [A].
+    ``T`` is the first object's step count. ``nocturne``: ``height`` may be absent (0, unknown) and
+    ``id`` absent from every object (the object's index instead)."""
     first = _require(path, objects[0], "valid", 0)
     t = len(first) if isinstance(first, list) else 0
     rows: dict[str, list] = {k: [] for k in ("valid", "position", "velocity", "heading", "extent", "type", "id")}
@@ -173,12 +236,17 @@ def _object_columns(path: Path, objects: Sequence[Any]) -> dict[str, np.ndarray]
         rows["position"].append(_steps(path, i, "position", _require(path, obj, "position", i), ("x", "y"), t))
         rows["velocity"].append(_steps(path, i, "velocity", _require(path, obj, "velocity", i), ("x", "y"), t))
         rows["heading"].append(_steps(path, i, "heading", _require(path, obj, "heading", i), None, t))
-        rows["extent"].append(tuple(_require(path, obj, k, i) for k in ("length", "width", "height")))
+        height = obj.get("height", 0.0) if nocturne else _require(path, obj, "height", i)
+        rows["extent"].append((_require(path, obj, "length", i), _require(path, obj, "width", i), height))
         kind = _require(path, obj, "type", i)
         if not isinstance(kind, str) or kind.lower() not in KNOWN_TYPES:
             raise DataError(path, f"unknown object type {kind!r}; known: {sorted(KNOWN_TYPES)}", record=i, field="type")
         rows["type"].append(kind.lower())
-        rows["id"].append(_require(path, obj, "id", i))
+        rows["id"].append(obj.get("id", i) if nocturne else _require(path, obj, "id", i))
+    if nocturne:
+        has_id = ["id" in obj for obj in objects]
+        if any(has_id) and not all(has_id):
+            raise DataError(path, "present on some objects only", record=has_id.index(False), field="id")
 
     out: dict[str, np.ndarray] = {}
     for name, dtype in (
@@ -270,15 +338,16 @@ def _predict_mask(path: Path, metadata: Mapping[str, Any], a: int) -> np.ndarray
     return predict
 
 
-def _map_features(path: Path, roads: Any) -> tuple[MapFeature, ...]:
-    """``roads`` as MapFeatures; records are named ``roads[j]`` to tell them from object indices."""
+def _map_features(path: Path, roads: Any, ids_optional: bool = False) -> tuple[MapFeature, ...]:
+    """``roads`` as MapFeatures; records are named ``roads[j]`` to tell them from object indices.
+    ``ids_optional`` (Nocturne writes no road ids): a road without one is named by its index."""
     if not isinstance(roads, list):
         raise DataError(path, f"expected a list, got {type(roads).__name__}", field="roads")
     features = []
     for j, road in enumerate(roads):
         record = f"roads[{j}]"
         kind = _require(path, road, "type", record)
-        fid = road.get("id", road.get("map_element_id"))
+        fid = road.get("id", road.get("map_element_id", j if ids_optional else None))
         if fid is None:
             raise DataError(path, "missing", record=record, field="id")
         geometry = _require(path, road, "geometry", record)

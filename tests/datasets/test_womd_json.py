@@ -111,7 +111,7 @@ def test_arrays_follow_the_contract(folder: Path) -> None:
     }
 
 
-def test_is_source_claims_only_gpudrive_scenarios(folder: Path, tmp_path: Path) -> None:
+def test_is_source_claims_json_files_by_name_and_reading_names_the_layouts(folder: Path, tmp_path: Path) -> None:
     assert all(womd_json.is_source(folder / name) for name in COUNTS)
     assert not womd_json.is_source(folder / "SOURCE.md")
     assert not womd_json.is_source(folder)
@@ -119,9 +119,15 @@ def test_is_source_claims_only_gpudrive_scenarios(folder: Path, tmp_path: Path) 
     # Named like an AV2 map: refused even if it happened to contain an "objects" key.
     av2_map.write_text(json.dumps({"objects": [], "lane_segments": {}, "drivable_areas": {}}))
     assert not womd_json.is_source(av2_map)
+    # Any other .json looks like data by its name: reading it says which layouts are read.
     other = tmp_path / "config.json"
     other.write_text(json.dumps({"lane_segments": {}, "pedestrian_crossings": {}}))
-    assert not womd_json.is_source(other)
+    assert womd_json.is_source(other)
+    with pytest.raises(DataError) as info:
+        list(iter_scenes(other))
+    err = info.value
+    assert err.file == str(other) and "not a WOMD JSON layout" in err.problem
+    assert "lane_segments" in err.problem and "GPUDrive" in err.problem and "Nocturne" in err.problem
 
 
 def test_iter_scenes_reads_the_folder(folder: Path) -> None:
