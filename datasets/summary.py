@@ -1,4 +1,5 @@
-"""Counting what a data set holds: scenes, time step, steps, and agents per type."""
+"""Counting what a data set holds: scenes, time step, steps, agents per type, the scenes occlusion
+reasoning can use, and the files skipped as unreadable."""
 
 from __future__ import annotations
 
@@ -8,24 +9,34 @@ from typing import Any
 
 import numpy as np
 
+from navsds.datasets.scene_checks import REASON_KEYS, occlusion_problem
+from navsds.datasets.sources import SourceReport
 from navsds.datasets.types import Scene
 
 
-def summarize(scenes: Iterable[Scene]) -> dict[str, Any]:
+def summarize(scenes: Iterable[Scene], report: SourceReport | None = None) -> dict[str, Any]:
     """Counts over ``scenes``, consumed one at a time (a stream of any length).
+
+    Args:
+        report: the :class:`~navsds.datasets.sources.SourceReport` the stream fills (read once the
+            stream is consumed), for the files skipped as unreadable; None for generated scenes.
 
     Returns:
         A dict of counts,
         ``{"scenes": n, "dt": seconds, "steps": most steps in a scene, "types": {type: {"agents": a,
-        "fully_valid": f}}}``, with types as the sources name them (lower-case; the ego counts under
-        its own type) and ``fully_valid`` the agents valid at every step of their scene. ``dt`` is a
-        number when every scene shares it, else the sorted list of the distinct values.
+        "fully_valid": f}}, "occlusion": {"usable": u, "no_ego": k, ...}, "skipped_bad": [{"path",
+        "reason", "scenes_read"}, ...]}``, with types as the sources name them (lower-case; the ego
+        counts under its own type), ``fully_valid`` the agents valid at every step of their scene and
+        ``occlusion`` the scenes :func:`~navsds.datasets.scene_checks.occlusion_problem` passes and,
+        per reason, those it rules out. ``dt`` is a number when every scene shares it, else the
+        sorted list of the distinct values.
     """
     n = 0
     steps = 0
     dts: set[float] = set()
     agents: Counter[str] = Counter()
     full: Counter[str] = Counter()
+    occlusion: Counter[str] = Counter()
     for scene in scenes:
         tracks = scene.tracks
         n += 1
@@ -36,6 +47,8 @@ def summarize(scenes: Iterable[Scene]) -> dict[str, Any]:
         fully = tracks.fully_valid()
         kinds, counts = np.unique(tracks.types[fully].astype(str), return_counts=True)
         full.update(dict(zip(kinds.tolist(), counts.tolist(), strict=True)))
+        problem = occlusion_problem(scene)
+        occlusion["usable" if problem is None else REASON_KEYS[problem]] += 1
     dt: float | list[float] | None
     dt = None if not dts else (dts.pop() if len(dts) == 1 else sorted(dts))
     return {
@@ -43,6 +56,8 @@ def summarize(scenes: Iterable[Scene]) -> dict[str, Any]:
         "dt": dt,
         "steps": steps,
         "types": {t: {"agents": agents[t], "fully_valid": full[t]} for t in sorted(agents)},
+        "occlusion": {"usable": occlusion["usable"], **{k: occlusion[k] for k in REASON_KEYS.values() if occlusion[k]}},
+        "skipped_bad": [] if report is None else report.to_dict()["skipped_bad"],
     }
 
 
@@ -62,4 +77,12 @@ def format_summary(summary: dict[str, Any], title: str = "") -> str:
     total_a = sum(r["agents"] for r in summary["types"].values())
     total_f = sum(r["fully_valid"] for r in summary["types"].values())
     lines.append(f"{'all':<{width}}  {total_a:>8}  {total_f:>11}")
+    occlusion = dict(summary["occlusion"])
+    usable = occlusion.pop("usable")
+    why = "; ".join(f"{k.replace('_', ' ')}: {v}" for k, v in occlusion.items())
+    lines.append(f"usable for occlusion reasoning: {usable} of {summary['scenes']}" + (f" ({why})" if why else ""))
+    skipped = summary["skipped_bad"]
+    if skipped:
+        lines.append(f"skipped as unreadable (--skip-bad): {len(skipped)}")
+        lines += [f"  {s['path']}: {s['reason']}" for s in skipped]
     return "\n".join(lines)
