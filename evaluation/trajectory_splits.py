@@ -77,16 +77,20 @@ def trajectory_set(
     scenes: Sequence[Scene], category: str, config: SplitConfig | None = None
 ) -> tuple[TrajectorySet, dict[str, int]]:
     """Every fully valid track of ``category`` in its own frame at step 0, with the cGMM features
-    (the initial pose in its scene's ego frame, :func:`~navsds.datasets.pose_features.initial_state_features`),
-    and the selection's counts. ``config`` None: :class:`SplitConfig`'s defaults.
+    (the initial pose in its scene's ego frame, :func:`~navsds.datasets.pose_features.initial_state_features`;
+    None when a scene a track comes from has no ego), and the selection's counts. ``config`` None:
+    :class:`SplitConfig`'s defaults.
 
     Raises:
-        ValueError: no such track, or a scene without an ego.
+        ValueError: no such track.
     """
     config = SplitConfig() if config is None else config
     sel = select_trajectories(scenes, category, steps=config.steps, vehicles=config.vehicles)
     tracks, _ = egocentric_selection(sel)
-    features = initial_state_features(sel.tracks, ego_frames(scenes, sel))
+    # no ego, no shared frame: the features are left out, and only a model that needs them refuses
+    selected = set(np.unique(sel.scene_ids.astype(str)).tolist())
+    with_ego = all(s.tracks.ego_index is not None for s in scenes if s.id in selected)
+    features = initial_state_features(sel.tracks, ego_frames(scenes, sel)) if with_ego else None
     return TrajectorySet(tracks.positions, tracks.velocities, features), dict(sel.counts)
 
 
