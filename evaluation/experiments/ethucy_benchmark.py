@@ -4,8 +4,10 @@ and averaged (protocol and models: :doc:`/evaluation`, "ETH/UCY")."""
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -15,9 +17,10 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from navsds.datasets.ethucy import DT, SCENES, leave_one_out, read_source, sequence_windows
+from navsds.datasets.ethucy import DT, SCENES, leave_one_out, sequence_windows
+from navsds.datasets.sources import SourceReport, iter_scenes
 from navsds.datasets.transforms import Frames, to_frame
-from navsds.evaluation.experiments.outputs import write_csv, write_text
+from navsds.evaluation.experiments.outputs import RunProgress, fingerprint_files, write_csv, write_text
 from navsds.evaluation.metrics import coverage, min_displacement, negative_log_likelihood
 from navsds.evaluation.predictors import (
     ConditionalGMMPredictor,
@@ -131,16 +134,23 @@ def window_frames(positions: np.ndarray, obs_len: int) -> Frames:
     return Frames(origin=last, yaw=yaw, step=obs_len - 1)
 
 
-def window_set(files: list[Path], obs_len: int, pred_len: int) -> TrajectorySet:
+def window_set(
+    files: list[Path],
+    obs_len: int,
+    pred_len: int,
+    skip_bad: bool = False,
+    report: SourceReport | None = None,
+) -> TrajectorySet:
     """Every benchmark window of ``files`` (cut as Social-GAN cuts them) in its own frame
     (:func:`window_frames`), with velocities by differences (m/s) and the cGMM's features (speed, and
-    the positions 7 and 4 steps back, in the window's frame)."""
+    the positions 7 and 4 steps back, in the window's frame). ``skip_bad`` and ``report``: as
+    :func:`~navsds.datasets.sources.iter_scenes` takes them (a file that fails to read is skipped and
+    listed, instead of stopping the run)."""
     parts = []
-    for path in files:
-        for scene in read_source(path):
-            windows = sequence_windows(scene.tracks, obs_len, pred_len)["positions"]
-            if len(windows):
-                parts.append(windows)
+    for scene in iter_scenes(files, "ethucy", skip_bad=skip_bad, report=report):
+        windows = sequence_windows(scene.tracks, obs_len, pred_len)["positions"]
+        if len(windows):
+            parts.append(windows)
     if not parts:
         raise ValueError(f"no {obs_len + pred_len}-step window in {[str(f) for f in files]}")
     raw = np.concatenate(parts)
@@ -234,7 +244,11 @@ def average_rows(rows: list[dict[str, Any]], scenes: tuple[str, ...]) -> list[di
     return out
 
 
-def write_outputs(rows: list[dict[str, Any]], config: ETHUCYConfig, out: Path) -> list[str]:
+def write_outputs(
+    rows: list[dict[str, Any]], config: ETHUCYConfig, out: Path, data: SourceReport | None = None
+) -> list[str]:
+    """``ethucy.csv`` and ``ethucy.md`` of ``rows`` (with the ``avg`` rows of the scenes all done), each
+    replaced whole; ``data``: what reading the files did, for the notes of ``ethucy.md``."""
     done = tuple(s for s in config.scenes if any(r["scene"] == s for r in rows))
     everything = rows + average_rows(rows, config.scenes)
     write_csv(out / "ethucy.csv", everything, CSV_COLUMNS, float_format=".4f")
@@ -266,6 +280,8 @@ def write_outputs(rows: list[dict[str, Any]], config: ETHUCYConfig, out: Path) -
         "is the average of #53's per-scene table. Schöller et al.'s constant velocity cuts windows its own "
         "way; on the Social-GAN windows used here its per-scene table averages 0.52 / 1.14.",
     ]
+    if data is not None:
+        lines += ["", "Data: " + data.describe()]
     write_text(out / "ethucy.md", "\n".join(lines) + "\n")
     return [str(out / "ethucy.csv"), str(out / "ethucy.md")]
 
@@ -275,20 +291,47 @@ def run_ethucy(
     out_dir: str | os.PathLike[str],
     config: ETHUCYConfig | None = None,
     progress: bool = True,
+    skip_bad: bool = False,
+    report: SourceReport | None = None,
+    resume: bool = False,
+    on_model: Callable[[str, str], None] | None = None,
 ) -> list[dict[str, Any]]:
-    """Run the benchmark on the ETH/UCY folder ``root`` (holding ``datasets/``); writes
-    ``ethucy.csv`` and ``ethucy.md`` to ``out_dir`` after every scene. Returns the per-scene rows."""
+    """Run the benchmark on the ETH/UCY folder ``root`` (holding ``datasets/``); writes ``ethucy.csv``
+    and ``ethucy.md`` to ``out_dir`` after every model (each file replaced whole). Returns the
+    per-scene rows.
+
+    Every (scene, model) is a unit of work saved under ``out_dir/.progress/ethucy`` as it finishes;
+    with ``resume`` the units an earlier run of the same settings and files finished are read back
+    instead of computed, and the outputs are the bytes an uninterrupted run writes (every unit has
+    its own seeded keys).
+
+    Args:
+        skip_bad: a split file that fails to read is skipped and listed in ``report`` and
+            ``ethucy.md`` instead of stopping the run.
+        report: filled with what reading the files did (a new one when None).
+        on_model: called with (scene, model) before each model computed.
+
+    Raises:
+        DataError: a file fails to read (without ``skip_bad``).
+        ValueError: ``resume`` on a run of other settings or files.
+    """
     config = config or ETHUCYConfig()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    report = SourceReport() if report is None else report
+    splits = {scene: leave_one_out(root, scene) for scene in config.scenes}
+    used = [f for scene in config.scenes for split in ("train", "test") for f in splits[scene][split]]
+    fingerprint = {"run": "ethucy", "config": dataclasses.asdict(config), "files": fingerprint_files(used)}
+    units = RunProgress(out, "ethucy", fingerprint, resume)
     rows: list[dict[str, Any]] = []
     key = jax.random.PRNGKey(config.seed)
     bar = tqdm(total=len(config.scenes) * len(config.models), desc="ETH/UCY", unit="model", disable=not progress)
     try:
         for s_index, scene in enumerate(config.scenes):
-            files = leave_one_out(root, scene)
-            train = window_set(files["train"], config.obs_len, config.pred_len)
-            test = window_set(files["test"], config.obs_len, config.pred_len)
+            files = splits[scene]
+            # read even when every model is restored: the report of skipped files stays whole
+            train = window_set(files["train"], config.obs_len, config.pred_len, skip_bad, report)
+            test = window_set(files["test"], config.obs_len, config.pred_len, skip_bad, report)
             log.info("%s: %d train, %d test windows", scene, train.num_agents, test.num_agents)
             if config.max_train_windows is not None and train.num_agents > config.max_train_windows:
                 keep = np.random.default_rng([config.seed, s_index]).choice(
@@ -298,14 +341,24 @@ def run_ethucy(
                 log.info("%s: fitting on a seeded subsample of %d train windows", scene, train.num_agents)
             for m_index, name in enumerate(config.models):
                 bar.set_postfix_str(f"{scene} {name}")
-                k = jax.random.fold_in(jax.random.fold_in(key, s_index), m_index)
-                k_fit, k_pred, k_score = jax.random.split(k, 3)
-                predictor = _predictor(name, config)
-                fitted = predictor.fit(train, k_fit)
-                prediction = predictor.predict(fitted, test, config.obs_len, k_pred)
-                rows += score_prediction(scene, name, prediction, test.positions, k_score, config.hdr_draws)
+                unit = f"{scene}-{name}"
+                if units.done(unit):
+                    rows += units.load(unit)[0]
+                else:
+                    if on_model is not None:
+                        on_model(scene, name)
+                    k = jax.random.fold_in(jax.random.fold_in(key, s_index), m_index)
+                    k_fit, k_pred, k_score = jax.random.split(k, 3)
+                    predictor = _predictor(name, config)
+                    fitted = predictor.fit(train, k_fit)
+                    prediction = predictor.predict(fitted, test, config.obs_len, k_pred)
+                    scored = score_prediction(scene, name, prediction, test.positions, k_score, config.hdr_draws)
+                    units.save(unit, scored)
+                    rows += scored
+                write_outputs(rows, config, out, report)
                 bar.update()
-            write_outputs(rows, config, out)
     finally:
         bar.close()
+    if units.restored:
+        log.info("resumed: %d of %d models read back from %s", units.restored, bar.total, units.folder)
     return rows

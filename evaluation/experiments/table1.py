@@ -7,6 +7,7 @@ in :mod:`navsds.evaluation.trajectory_splits`)."""
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 from collections.abc import Callable, Sequence
@@ -19,8 +20,16 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
+from navsds.datasets.scene_checks import NO_EGO, skip_message
+from navsds.datasets.sources import SourceReport
 from navsds.datasets.types import Scene
-from navsds.evaluation.experiments.outputs import write_csv, write_text
+from navsds.evaluation.experiments.outputs import (
+    RunProgress,
+    fingerprint_scenes,
+    replacing,
+    write_csv,
+    write_text,
+)
 from navsds.evaluation.metrics import (
     displacement_error,
     hdr_mass,
@@ -45,6 +54,8 @@ MODELS = ("GMM", "cGMM", "rSLDS-ro", "rSLDS", "rSLDS-c10", "rSLDS-c50")
 METRICS = ("ADE", "NCE", "FDE", "NLL", "coverage90")
 AGENT_TYPES = ("vehicle", "pedestrian")
 CSV_COLUMNS = ("agent_type", "model", "metric", "horizon", "value", "n_train", "n_test")
+#: Sampled futures drawn per agent in the fan figure.
+FAN_SAMPLES = 30
 
 
 @dataclass(frozen=True)
@@ -256,6 +267,8 @@ class Table1Result:
     rows: list[dict[str, Any]] = field(default_factory=list)
     counts: dict[str, dict[str, int]] = field(default_factory=dict)
     files: list[str] = field(default_factory=list)
+    data: SourceReport | None = None
+    resumed: int = 0
 
 
 def format_markdown(result: Table1Result, config: Table1Config, title: str) -> str:
@@ -296,6 +309,8 @@ def format_markdown(result: Table1Result, config: Table1Config, title: str) -> s
             lines.append("")
     for agent_type, counts in result.counts.items():
         lines.append(f"Selection of {agent_type}s: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
+    if result.data is not None:
+        lines += ["", "Data: " + result.data.describe()]
     return "\n".join(lines) + "\n"
 
 
@@ -307,27 +322,48 @@ def run_table1(
     title: str = "",
     progress: bool = True,
     on_model: Callable[[str, str], None] | None = None,
+    data: SourceReport | None = None,
+    resume: bool = False,
 ) -> Table1Result:
     """Fit and score every model of ``config.models`` for every agent type; write the outputs to
     ``out_dir`` as each model finishes: ``table1.csv`` (long form), ``table1.md`` and per agent type
-    ``ade_by_step_<type>.png``, ``calibration_<type>.png`` and ``fans_<type>.png``.
+    ``ade_by_step_<type>.png``, ``calibration_<type>.png`` and ``fans_<type>.png``, each file replaced
+    whole, so an interruption leaves the last complete one.
+
+    Every (agent type, model) is a unit of work saved under ``out_dir/.progress/table1`` as it
+    finishes (:class:`~navsds.evaluation.experiments.outputs.RunProgress`); with ``resume`` the units
+    an earlier run of the same settings and data finished are read back instead of computed, and the
+    outputs are the same bytes an uninterrupted run writes (every unit has its own seeded keys; a
+    model whose shared fit, rSLDS for rSLDS-c10 / -c50, was restored fits it again from its key).
 
     Args:
         scenes: training scenes (and test scenes, split by the seed, when ``test_scenes`` is None).
         test_scenes: scenes to test on, all of them (no split).
-        on_model: called with (agent type, model) before each model (e.g. for logging).
+        on_model: called with (agent type, model) before each model computed (e.g. for logging).
+        data: what reading the scenes did (files read, skipped as unreadable), for ``table1.md``.
+        resume: continue the run whose units ``out_dir`` holds.
 
     Raises:
-        ValueError: a scene with another time step, too few tracks of a type, scenes without an ego
-            (the cGMM's features are in the ego's frame).
+        ValueError: a scene with another time step, too few tracks of a type, the cGMM on scenes
+            without an ego (its features are in the ego's frame), or ``resume`` on a run of other
+            settings or data.
     """
     config = config or Table1Config()
     scenes = list(scenes)
     test_scenes = None if test_scenes is None else list(test_scenes)
     _check_dt(scenes + (test_scenes or []), config.dt)
+    if "cGMM" in config.models:
+        _check_ego(scenes + (test_scenes or []))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    result = Table1Result()
+    fingerprint = {
+        "run": "table1",
+        "config": dataclasses.asdict(config),
+        "scenes": fingerprint_scenes(scenes),
+        "test_scenes": fingerprint_scenes(test_scenes),
+    }
+    units = RunProgress(out, "table1", fingerprint, resume)
+    result = Table1Result(data=data)
     key = jax.random.PRNGKey(config.seed)
     bar = tqdm(total=len(config.agent_types) * len(config.models), desc="Table 1", unit="model", disable=not progress)
     # every split first: one padded test size for all agent types, so the metrics compile once
@@ -340,18 +376,27 @@ def run_table1(
             log.info("%s: %d train, %d test tracks", agent_type, split.train.num_agents, split.test.num_agents)
             fits: dict[str, Any] = {}
             scored: dict[str, ModelResult] = {}
+            fans = min(config.num_fans, split.test.num_agents)
             for m_index, name in enumerate(config.models):
                 bar.set_postfix_str(f"{agent_type} {name}")
-                if on_model is not None:
-                    on_model(agent_type, name)
-                model_key = jax.random.fold_in(jax.random.fold_in(key, a_index), m_index)
-                predictor = _predictor(name, config)
-                fit_name = _fit_key(name)
-                if fit_name not in fits:
-                    fit_key = jax.random.fold_in(jax.random.fold_in(key, 100 + a_index), MODELS.index(fit_name))
-                    fits[fit_name] = predictor.fit(split.train, fit_key)
-                prediction = predictor.predict(fits[fit_name], split.test, config.context(name), model_key)
-                scored[name] = score(name, agent_type, prediction, split, config, model_key, num_agents)
+                unit = f"{agent_type}-{name}"
+                if units.done(unit):
+                    scored[name] = _restore(*units.load(unit))
+                else:
+                    if on_model is not None:
+                        on_model(agent_type, name)
+                    model_key = jax.random.fold_in(jax.random.fold_in(key, a_index), m_index)
+                    predictor = _predictor(name, config)
+                    fit_name = _fit_key(name)
+                    if fit_name not in fits:
+                        fit_key = jax.random.fold_in(jax.random.fold_in(key, 100 + a_index), MODELS.index(fit_name))
+                        fits[fit_name] = predictor.fit(split.train, fit_key)
+                    prediction = predictor.predict(fits[fit_name], split.test, config.context(name), model_key)
+                    computed = score(name, agent_type, prediction, split, config, model_key, num_agents)
+                    rows, arrays = computed.rows, _unit_arrays(computed, fans)
+                    units.save(unit, rows, arrays)
+                    # the figures draw from the saved form, so a resumed run draws the same
+                    scored[name] = _restore(rows, arrays)
                 result.rows += scored[name].rows
                 write_csv(out / "table1.csv", result.rows, CSV_COLUMNS)
                 write_text(out / "table1.md", format_markdown(result, config, title))
@@ -359,8 +404,53 @@ def run_table1(
             result.files += _figures(agent_type, scored, split, config, out)
     finally:
         bar.close()
+    result.resumed = units.restored
+    if units.restored:
+        log.info("resumed: %d of %d models read back from %s", units.restored, bar.total, units.folder)
     result.files = [str(out / "table1.csv"), str(out / "table1.md"), *result.files]
     return result
+
+
+def _check_ego(scenes: Sequence[Scene]) -> None:
+    missing = [s for s in scenes if s.tracks.ego_index is None]
+    if missing:
+        shown = "; ".join(skip_message(s, "no ego") for s in missing[:3])
+        raise ValueError(
+            f"the cGMM conditions on each agent's initial pose in its scene's ego frame, and {len(missing)} of "
+            f"{len(scenes)} scenes have none ({shown}{'; ...' if len(missing) > 3 else ''}): {NO_EGO}. "
+            "Leave the cGMM out (--models GMM rSLDS-ro rSLDS rSLDS-c10 rSLDS-c50) for such data"
+        )
+
+
+def _unit_arrays(result: ModelResult, fans: int) -> dict[str, np.ndarray]:
+    """What the figures need of one model's result, as arrays: the per-step ADE, the calibration
+    curve and the prediction of the first ``fans`` test agents (samples as many as a fan draws)."""
+    mix = subset_prediction(result.prediction, slice(0, fans))
+    arrays = {
+        "ade_by_step": np.asarray(result.ade_by_step),
+        "first_step": np.asarray(result.first_step),
+        "levels": np.asarray(result.calibration[0]),
+        "coverage": np.asarray(result.calibration[1]),
+        "weights": np.asarray(mix.mixture.weights),
+        "means": np.asarray(mix.mixture.means),
+        "covariances": np.asarray(mix.mixture.covariances),
+        "step_mixtures": np.asarray(mix.step_mixtures),
+    }
+    if mix.samples is not None:
+        arrays["samples"] = np.asarray(mix.samples[:, :FAN_SAMPLES])
+    return arrays
+
+
+def _restore(rows: list[dict[str, Any]], arrays: dict[str, np.ndarray]) -> ModelResult:
+    """A :class:`ModelResult` from a unit's saved rows and arrays (its prediction: the fan agents')."""
+    first = int(arrays["first_step"])
+    prediction = Prediction(
+        TrajectoryMixture(arrays["weights"], arrays["means"], arrays["covariances"]),
+        first,
+        arrays.get("samples"),
+        bool(arrays["step_mixtures"]),
+    )
+    return ModelResult(rows, arrays["ade_by_step"], first, (arrays["levels"], arrays["coverage"]), prediction)
 
 
 def _figures(
@@ -373,16 +463,21 @@ def _figures(
     calib = {name: r.calibration for name, r in scored.items()}
     preds = {name: r.prediction for name, r in scored.items()}
     n = min(config.num_fans, split.test.num_agents)
-    return [
-        plot_ade_by_step(curves, out / f"ade_by_step_{agent_type}.png", title=f"{agent_type}s: ADE by horizon"),
-        plot_calibration(calib, out / f"calibration_{agent_type}.png", title=f"{agent_type}s: calibration"),
+    paths = [out / f"{kind}_{agent_type}.png" for kind in ("ade_by_step", "calibration", "fans")]
+    # each written beside its file and renamed onto it: a Ctrl-C mid-figure keeps the last whole one
+    with replacing(paths[0]) as tmp:
+        plot_ade_by_step(curves, tmp, title=f"{agent_type}s: ADE by horizon")
+    with replacing(paths[1]) as tmp:
+        plot_calibration(calib, tmp, title=f"{agent_type}s: calibration")
+    with replacing(paths[2]) as tmp:
         plot_trajectory_fans(
             np.asarray(split.test.positions[:n]),
             {k: subset_prediction(p, slice(0, n)) for k, p in preds.items()},
-            out / f"fans_{agent_type}.png",
+            tmp,
             title=f"{agent_type}s: test agents",
-        ),
-    ]
+            max_samples=FAN_SAMPLES,
+        )
+    return [str(p) for p in paths]
 
 
 def subset_prediction(prediction: Prediction, index: slice | np.ndarray) -> Prediction:
