@@ -1,5 +1,10 @@
 """The ``navsds`` command line. Subcommands grow with the library; each is a thin layer over a
-library function, so anything the CLI does a notebook can do too."""
+library function, so anything the CLI does a notebook can do too.
+
+Exit codes: 0 done, every data file read; 2 an error (bad usage or settings, a path that does not
+exist, a file no reader recognises or that fails to read), named on stderr; 3 done, but
+``--skip-bad`` skipped files that failed to read (listed in the output); 130 interrupted (Ctrl-C):
+every file written so far is whole, and ``--resume`` continues a ``table1`` or ``ethucy`` run."""
 
 from __future__ import annotations
 
@@ -16,10 +21,13 @@ from tqdm import tqdm
 
 from navsds.datasets.errors import DataError
 from navsds.datasets.ethucy import SCENES as ETHUCY_SCENES
-from navsds.datasets.sources import FORMATS, iter_scenes
+from navsds.datasets.sources import FORMATS, SourceReport, iter_scenes
 from navsds.datasets.summary import format_summary, summarize
 from navsds.datasets.synthetic import generate_scene
 from navsds.datasets.types import Scene
+
+#: The exit codes (see the module docstring).
+EXIT_OK, EXIT_ERROR, EXIT_SKIPPED, EXIT_INTERRUPTED = 0, 2, 3, 130
 
 
 def _synthetic(num: int, seed: int) -> Iterator[Scene]:
@@ -27,20 +35,36 @@ def _synthetic(num: int, seed: int) -> Iterator[Scene]:
         yield generate_scene(i, seed)
 
 
+def _read(paths: Sequence[str], format: str, skip_bad: bool, report: SourceReport) -> list[Scene]:
+    """The scenes under ``paths`` behind a progress bar (on stderr, hidden when it is no terminal)."""
+    scenes = iter_scenes(paths, format, skip_bad=skip_bad, report=report)
+    return list(tqdm(scenes, desc="reading scenes", unit="scene", disable=None, leave=False))
+
+
+def _done(report: SourceReport | None) -> int:
+    """The exit code of a finished command: whether ``--skip-bad`` skipped files."""
+    if report is not None and report.bad:
+        print(f"navsds: skipped {len(report.bad)} unreadable file(s), listed above (--skip-bad)", file=sys.stderr)
+        return EXIT_SKIPPED
+    return EXIT_OK
+
+
 def _data_summary(args: argparse.Namespace) -> int:
+    report = None
     if args.paths:
-        scenes: Iterator[Scene] = iter_scenes(args.paths, args.format)
+        report = SourceReport()
+        scenes: Iterator[Scene] = iter_scenes(args.paths, args.format, skip_bad=args.skip_bad, report=report)
         title = " ".join(args.paths)
     else:
         scenes = _synthetic(args.scenes, args.seed)
         title = f"synthetic scenes (seed {args.seed})"
     # The bar goes to stderr and hides itself when stderr is not a terminal (CI, pipes).
-    summary = summarize(tqdm(scenes, desc="reading scenes", unit="scene", disable=None, leave=False))
+    summary = summarize(tqdm(scenes, desc="reading scenes", unit="scene", disable=None, leave=False), report)
     if args.json:
         print(json.dumps(summary))
     else:
         print(format_summary(summary, title))
-    return 0
+    return _done(report)
 
 
 def _format_confusion(result: dict, title: str) -> str:
@@ -110,22 +134,23 @@ def _table1(args: argparse.Namespace) -> int:
     if args.agent_types:
         overrides["agent_types"] = tuple(args.agent_types)
     config = Table1Config.quick(**overrides) if args.quick else Table1Config(**overrides)
+    report = SourceReport() if args.data else None
     if args.data:
-        scenes = list(
-            tqdm(iter_scenes(args.data, args.format), desc="reading scenes", unit="scene", disable=None, leave=False)
-        )
+        scenes = _read(args.data, args.format, args.skip_bad, report)
         title = " ".join(args.data)
     else:
         scenes = generate_scenes(args.scenes, args.seed)
         title = f"{args.scenes} synthetic scenes (seed {args.seed})"
     test = None
     if args.test:
-        test = list(iter_scenes(args.test, args.format))
+        test_report = SourceReport()
+        test = _read(args.test, args.format, args.skip_bad, test_report)
+        report = test_report if report is None else report.merge(test_report)
         title += " -> test " + " ".join(args.test)
-    result = run_table1(scenes, args.out, config, test_scenes=test, title=title)
+    result = run_table1(scenes, args.out, config, test_scenes=test, title=title, data=report, resume=args.resume)
     print(Path(result.files[1]).read_text())
     print("wrote " + ", ".join(result.files))
-    return 0
+    return _done(report)
 
 
 def _ethucy(args: argparse.Namespace) -> int:
@@ -137,11 +162,14 @@ def _ethucy(args: argparse.Namespace) -> int:
     overrides = {"seed": args.seed}
     if args.scenes:
         overrides["scenes"] = tuple(args.scenes)
+    if args.models:
+        overrides["models"] = tuple(args.models)
     config = ETHUCYConfig.quick(**overrides) if args.quick else ETHUCYConfig(**overrides)
-    run_ethucy(args.data, args.out, config)
+    report = SourceReport()
+    run_ethucy(args.data, args.out, config, skip_bad=args.skip_bad, report=report, resume=args.resume)
     print((Path(args.out) / "ethucy.md").read_text())
     print(f"wrote {os.path.join(args.out, 'ethucy.csv')}, {os.path.join(args.out, 'ethucy.md')}")
-    return 0
+    return _done(report)
 
 
 def _prior_exists(text: str) -> float | str:
@@ -210,9 +238,31 @@ def _compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _skip_bad_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--skip-bad",
+        action="store_true",
+        help="skip data files that fail to read, and list them (exit code 3), instead of stopping at the first",
+    )
+
+
+def _resume_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the interrupted run of the same settings in --out from the models it finished",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="navsds", description=__doc__)
-    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    parser.add_argument(
+        "-v",
+        "--verbose",
+        action="count",
+        default=0,
+        help="log progress details; twice (-vv): also every file passed over as not data, and why",
+    )
     commands = parser.add_subparsers(dest="command", required=True)
 
     data = commands.add_parser("data", help="inspect data sets")
@@ -226,6 +276,7 @@ def build_parser() -> argparse.ArgumentParser:
     summary.add_argument("paths", nargs="*", metavar="PATH", help="files, folders or globs of scenes")
     summary.add_argument("--format", choices=FORMATS, default="auto", help="source format (default: detect)")
     summary.add_argument("--json", action="store_true", help="print one JSON object")
+    _skip_bad_option(summary)
     summary.add_argument("--scenes", type=int, default=16, help="synthetic scenes when no PATH is given")
     summary.add_argument("--seed", type=int, default=0, help="synthetic seed when no PATH is given")
     summary.set_defaults(run=_data_summary)
@@ -330,6 +381,8 @@ def build_parser() -> argparse.ArgumentParser:
     table1.add_argument(
         "--agent-types", nargs="+", choices=("vehicle", "pedestrian"), help="a subset of the agent types (default both)"
     )
+    _skip_bad_option(table1)
+    _resume_option(table1)
     table1.set_defaults(run=_table1)
 
     compare = commands.add_parser(
@@ -374,6 +427,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="fewer components, iterations, samples and coverage draws, and a seeded subsample of the "
         "training windows (ETHUCYConfig.quick)",
     )
+    ethucy.add_argument(
+        "--models", nargs="+", choices=("CV", "GMM", "cGMM", "rSLDS"), help="a subset of the models (default all four)"
+    )
+    _skip_bad_option(ethucy)
+    _resume_option(ethucy)
     ethucy.set_defaults(run=_ethucy)
     return parser
 
@@ -381,12 +439,16 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
+    if args.verbose:
+        # navsds's own details only: -vv would drown them in jax's and matplotlib's debug logs
+        logging.getLogger("navsds").setLevel(logging.INFO if args.verbose == 1 else logging.DEBUG)
     try:
         return args.run(args)
     except (DataError, FileNotFoundError, ValueError) as exc:
         print(f"navsds: error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_ERROR
     except KeyboardInterrupt:
-        print("navsds: interrupted", file=sys.stderr)
-        return 130
+        resumable = " (rerun with --resume to continue)" if getattr(args, "resume", None) is not None else ""
+        print(f"navsds: interrupted; the files written so far are complete{resumable}", file=sys.stderr)
+        return EXIT_INTERRUPTED
