@@ -69,6 +69,30 @@ TYPE_CATEGORY: dict[str, str] = {
 }
 
 
+#: The most agent-steps one scene may hold (2**25, about 33 million; the largest real scene read here,
+#: an ETH/UCY file, has 0.7 million). A larger grid comes from a corrupt size, count or time field,
+#: and is refused before its arrays are allocated (:func:`check_grid`).
+MAX_GRID_CELLS = 2**25
+
+
+def check_grid(
+    source: str | os.PathLike[str], record: int | str | None, agents: int | float, steps: int | float, field: str
+) -> None:
+    """Refuse a scene grid of ``agents`` x ``steps`` over :data:`MAX_GRID_CELLS` before it is built.
+
+    Raises:
+        DataError: naming ``source``, ``record`` and the ``field`` the size comes from.
+    """
+    if not (agents * steps <= MAX_GRID_CELLS):  # also refuses a NaN size
+        raise DataError(
+            source,
+            f"{agents:.0f} agents x {steps:.0f} steps is more than {MAX_GRID_CELLS} agent-steps: "
+            "a corrupt size or time value",
+            record=record,
+            field=field,
+        )
+
+
 def category_of(agent_type: str) -> str:
     """The model category (one of :data:`CATEGORIES`) of a source type name."""
     try:
@@ -270,7 +294,8 @@ def headings_from_velocities(velocities: np.ndarray, valid: np.ndarray, min_spee
     (the first moving heading is used before the agent first moves; 0 for an agent that never does)."""
     speed = np.linalg.norm(velocities, axis=-1)
     moving = valid & (speed >= min_speed)
-    raw = np.arctan2(velocities[..., 1], velocities[..., 0])
+    # arctan2 gives (-pi, pi]: exactly pi (moving along -x) is wrapped to -pi, the contract's [-pi, pi)
+    raw = wrap_angle(np.arctan2(velocities[..., 1], velocities[..., 0]))
     t = valid.shape[1]
     idx = np.where(moving, np.arange(t)[None, :], -1)
     last = np.maximum.accumulate(idx, axis=1)
@@ -302,8 +327,9 @@ def make_tracks(
 
     Every loader goes through here, so bad input fails the same way everywhere, with a
     :class:`DataError` naming ``source``, ``record`` and the field: an empty scene, a non-finite
-    value at a valid step, an unknown agent type, inconsistent shapes. Values at invalid steps are
-    ignored (sources put sentinels there) and set to 0.
+    value at a valid step, a negative box size, an unknown agent type, a track id used twice,
+    inconsistent shapes. Values at invalid steps are ignored (sources put sentinels there) and set
+    to 0.
 
     Args:
         positions: [A, T, 2] metres.
@@ -355,6 +381,10 @@ def make_tracks(
         if extents.shape == (a, 3):
             extents = np.broadcast_to(extents[:, None, :], (a, t, 3))
         extents = geometry("extents", extents, (3,))
+        negative = (extents < 0).any(axis=2)
+        if negative.any():
+            i, s = np.argwhere(negative)[0]
+            raise fail(f"negative box size {extents[i, s].tolist()} at agent {i}, step {s}", "extents")
         has_extent = (extents > 0).any(axis=(1, 2))
     else:
         extents = np.zeros((a, t, 3))
@@ -370,6 +400,12 @@ def make_tracks(
     ids_arr = np.array([str(x) for x in ids], dtype=object)
     if ids_arr.shape != (a,):
         raise fail(f"expected {a} track ids, got {ids_arr.shape[0]}", "id")
+    # an id names one track: a second track of the same id would make every lookup by id ambiguous
+    seen: dict[str, int] = {}
+    for i, track_id in enumerate(ids_arr):
+        if track_id in seen:
+            raise fail(f"track id {track_id!r} is used by agents {seen[track_id]} and {i}", "id")
+        seen[track_id] = i
 
     if velocities is None:
         velocities = _runs_derivative(positions, valid, dt)

@@ -96,3 +96,45 @@ def test_roles_split_the_ego_the_other_vehicles_and_the_pedestrians():
     assert ego == 0 and vehicles.tolist() == [] and pedestrians.tolist() == [1]
     with pytest.raises(ValueError, match="no ego"):
         make_tracks(**raw).roles()
+
+
+# --- found by fuzzing (tests/datasets/test_fuzz_loaders.py): make_tracks guards every loader ------
+
+
+def test_a_track_id_used_twice_is_refused():
+    raw = _raw()
+    raw["ids"] = [10, "10"]  # the same id once converted to str
+    with pytest.raises(DataError) as info:
+        make_tracks(**raw)
+    assert (info.value.file, info.value.record, info.value.field) == ("f.bin", 3, "id")
+    assert "agents 0 and 1" in info.value.problem
+
+
+def test_a_negative_box_size_at_a_valid_step_is_refused_and_ignored_elsewhere():
+    raw = _raw()
+    raw["extents"] = np.ones((2, 5, 3))
+    raw["extents"][1, 2, 1] = -1.7
+    with pytest.raises(DataError) as info:
+        make_tracks(**raw)
+    assert info.value.field == "extents" and "agent 1, step 2" in info.value.problem
+    raw["valid"][1, 2] = False
+    assert make_tracks(**raw).extents[1, 2].tolist() == [0.0, 0.0, 0.0]
+
+
+def test_a_grid_too_big_to_allocate_is_refused_by_check_grid():
+    from navsds.datasets.types import MAX_GRID_CELLS, check_grid
+
+    check_grid("f.bin", 0, 128, MAX_GRID_CELLS // 128, "steps")  # at the bound: allowed
+    for steps in (MAX_GRID_CELLS // 128 + 1, float("nan"), float("inf")):
+        with pytest.raises(DataError) as info:
+            check_grid("f.bin", 0, 128, steps, "steps")
+        assert (info.value.record, info.value.field) == (0, "steps")
+
+
+def test_a_heading_taken_from_a_velocity_along_minus_x_is_minus_pi_not_pi():
+    # arctan2(0, -v) is pi, outside the contract's [-pi, pi): an ETH/UCY file with a flipped byte
+    # made a pedestrian walk exactly along -x
+    raw = _raw(a=1, t=3)
+    raw["positions"] = np.array([[[2.0, 1.0], [1.0, 1.0], [0.0, 1.0]]])
+    tracks = make_tracks(**raw)
+    assert (tracks.headings == -np.pi).all()
