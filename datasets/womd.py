@@ -62,8 +62,13 @@ def read_source(path: Path) -> Iterator[Scene]:
             WOMD tf.Example, or content that breaks the data contract.
     """
     path = Path(path)
+    count = 0
     for index, payload in iter_records(path):
         yield parse_record(payload, source=path, record=index)
+        count += 1
+    if count == 0:
+        # a TFRecord of no records is well formed, but a data file that holds no scene is no data
+        raise DataError(path, "no records: an empty TFRecord file", record=0, field="length")
 
 
 def parse_record(payload: bytes, *, source: str | Path, record: int | str | None = None) -> Scene:
@@ -130,6 +135,9 @@ def scenario_to_scene(scenario: Any, *, source: str | Path, record: int | str | 
     if a == 0:
         raise fail("scenario has no tracks", "tracks")
     timestamps = np.asarray(scenario.timestamps_seconds, dtype=np.float64)
+    if timestamps.size and not (np.isfinite(timestamps).all() and (np.diff(timestamps) > 0).all()):
+        k = int(np.flatnonzero(~np.isfinite(timestamps) | np.r_[False, np.diff(timestamps) <= 0])[0])
+        raise fail(f"timestamps must be finite and increase, got {timestamps[k]} at step {k}", "timestamps_seconds")
     counts = np.fromiter((len(tr.states) for tr in tracks), dtype=np.int64, count=a)
     t = len(timestamps) if len(timestamps) else int(counts.max())
     bad = np.flatnonzero(counts != t)
@@ -185,6 +193,8 @@ def scenario_to_scene(scenario: Any, *, source: str | Path, record: int | str | 
     if not np.isfinite(z[valid]).all():
         raise fail("non-finite center_z at a valid step", "center_z")
     current = scenario.current_time_index if scenario.HasField("current_time_index") else None
+    if current is not None and not 0 <= current < t:
+        raise fail(f"current_time_index {current} outside 0..{t - 1}", "current_time_index")
     return Scene(
         id=scenario.scenario_id,
         tracks=agents,

@@ -365,3 +365,58 @@ def test_corrupt_frame_in_real_bytes(folder, tmp_path):
         path.write_bytes(raw[:cut])
         err = _error(path)
         assert (err.record, err.field) == (0, field)
+
+
+# --- found by fuzzing (tests/datasets/test_fuzz_loaders.py) ------------------------------------
+
+
+@pytest.mark.real_data
+def test_an_empty_tfrecord_is_refused_not_read_as_no_scenes(folder, tmp_path):
+    # the real file truncated to 0 bytes read as a file of no scenes: it vanished from every count
+    path = tmp_path / "cut.tfrecord"
+    path.write_bytes((folder / SCENARIO_1).read_bytes()[:0])
+    err = _error(path)
+    assert (err.record, err.field) == (0, "length") and "empty" in err.problem
+
+
+@pytest.mark.real_data
+@pytest.mark.parametrize("value", [math.inf, -math.inf, 1e300], ids=["inf", "-inf", "out-of-order"])
+def test_a_non_finite_or_out_of_order_timestamp_is_refused(folder, tmp_path, value):
+    # an inf left the median step at 0.1 s and came back in Scene.timestamps
+    message = _scenario(folder / SCENARIO_1)
+    message.timestamps_seconds[40] = value
+    err = _error(_rewrite(tmp_path, message))
+    assert (err.record, err.field) == (0, "timestamps_seconds") and "step 4" in err.problem
+
+
+@pytest.mark.real_data
+@pytest.mark.parametrize("index", [-1, 91, 2**31 - 1])
+def test_a_current_time_index_outside_the_steps_is_refused(folder, tmp_path, index):
+    message = _scenario(folder / SCENARIO_1)
+    message.current_time_index = index
+    err = _error(_rewrite(tmp_path, message))
+    assert (err.record, err.field) == (0, "current_time_index") and str(index) in err.problem
+
+
+@pytest.mark.real_data
+def test_a_track_id_used_twice_is_refused(folder, tmp_path):
+    message = _scenario(folder / SCENARIO_1)
+    message.tracks[9].id = message.tracks[2].id
+    err = _error(_rewrite(tmp_path, message))
+    assert (err.record, err.field) == (0, "id") and "agents 2 and 9" in err.problem
+    example = schema.Example()
+    example.ParseFromString(_payload(folder / EXAMPLE))
+    ids = example.features.feature["state/id"].float_list.value
+    ids[5] = ids[1]
+    err = _error(_rewrite(tmp_path, example))
+    assert (err.record, err.field) == (0, "id")
+
+
+@pytest.mark.real_data
+def test_a_negative_box_size_is_refused(folder, tmp_path):
+    message = _scenario(folder / SCENARIO_1)
+    state = message.tracks[3].states[20]
+    assert state.valid
+    state.width = -2.0
+    err = _error(_rewrite(tmp_path, message))
+    assert (err.record, err.field) == (0, "extents") and "agent 3, step 20" in err.problem
