@@ -16,7 +16,7 @@ import pyarrow.feather as feather
 import pyarrow.parquet as pq
 
 from navsds.datasets.errors import DataError
-from navsds.datasets.types import MapFeature, Scene, make_tracks
+from navsds.datasets.types import MapFeature, Scene, check_grid, make_tracks
 
 log = logging.getLogger(__name__)
 
@@ -219,6 +219,10 @@ def _read_table(path: Path, columns: Sequence[str], optional: Sequence[str] = ()
                 raise DataError(path, f"missing column {name!r} (has {sorted(names)})", field=name)
         wanted = [*columns, *(c for c in optional if c in names)]
         table = source.read(columns=wanted) if parquet else table.select(wanted)
+        # Arrow IPC (feather) is read as its bytes lie: a corrupt offset in an unchecked file makes
+        # the first access to its strings read outside the buffer (a crash, not an error). The full
+        # validation checks every offset and index first.
+        table.validate(full=True)
     except (OSError, pa.ArrowException) as exc:
         raise DataError(path, f"cannot read table: {exc}") from exc
     for name in wanted:
@@ -348,6 +352,7 @@ def read_scenario(path: Path) -> Scene:
             raise DataError(path, f"inconsistent num_timestamps {counts.tolist()}", field="num_timestamps")
         steps = int(counts[0])
     step = _numbers(path, table, "timestep", np.int64)
+    check_grid(path, scene_id, np.unique(_strings(table, "track_id")).size, steps, "num_timestamps")
     off = np.flatnonzero((step < 0) | (step >= steps))
     if off.size:
         raise DataError(path, f"timestep {step[off[0]]} outside 0..{steps - 1}", record=int(off[0]), field="timestep")
@@ -358,6 +363,14 @@ def read_scenario(path: Path) -> Scene:
     category = _per_track(
         path, _numbers(path, table, "object_category", np.int64), track, first, "object_category", ids
     )
+    off = np.flatnonzero((category < 0) | (category > FOCAL_CATEGORY))
+    if off.size:
+        raise DataError(
+            path,
+            f"track {str(ids[off[0]])!r} has object_category {category[off[0]]}, outside 0..{FOCAL_CATEGORY}",
+            record=int(first[off[0]]),
+            field="object_category",
+        )
 
     a = ids.size
     valid = np.zeros((a, steps), dtype=bool)
@@ -487,12 +500,22 @@ def read_sensor_log(folder: Path) -> Scene:
 
     stamps, step = np.unique(_numbers(ann_path, ann, "timestamp_ns", np.int64), return_inverse=True)
     ids, first, track = np.unique(_strings(ann, "track_uuid"), return_index=True, return_inverse=True)
+    check_grid(ann_path, scene_id, ids.size + 1, stamps.size, "timestamp_ns")
     _check_unique_cells(ann_path, track, step, stamps, ids, "timestamp_ns")
     categories = np.char.lower(_per_track(ann_path, _strings(ann, "category"), track, first, "category", ids))
 
     # Exact timestamp match only: interpolating a pose would hide a log whose files disagree.
     pose_stamps = _numbers(pose_path, poses, "timestamp_ns", np.int64)
     order = np.argsort(pose_stamps, kind="stable")
+    twice = np.flatnonzero(np.diff(pose_stamps[order]) == 0)
+    if twice.size:
+        row = int(order[twice[0] + 1])
+        raise DataError(
+            pose_path,
+            f"two ego poses at timestamp {int(pose_stamps[row])} (rows {int(order[twice[0]])} and {row})",
+            record=row,
+            field="timestamp_ns",
+        )
     at = np.minimum(np.searchsorted(pose_stamps, stamps, sorter=order), pose_stamps.size - 1)
     pose_row = order[np.maximum(at, 0)] if pose_stamps.size else np.zeros(stamps.size, dtype=np.int64)
     found = pose_stamps[pose_row] == stamps if pose_stamps.size else np.zeros(stamps.size, dtype=bool)
@@ -540,7 +563,12 @@ def read_sensor_log(folder: Path) -> Scene:
     extents = np.zeros((a, t, 3))
     extents[track, step] = np.stack([_numbers(ann_path, ann, c) for c in ("length_m", "width_m", "height_m")], axis=-1)
     interior = np.full((a, t), -1, dtype=np.int64)
-    interior[track, step] = _numbers(ann_path, ann, "num_interior_pts", np.int64)
+    counts = _numbers(ann_path, ann, "num_interior_pts", np.int64)
+    negative = np.flatnonzero(counts < 0)
+    if negative.size:
+        row = int(negative[0])
+        raise DataError(ann_path, f"a count of {counts[row]} lidar points", record=row, field="num_interior_pts")
+    interior[track, step] = counts
 
     tracks = make_tracks(
         source=ann_path,
@@ -629,7 +657,7 @@ def read_map(path: Path) -> tuple[MapFeature, ...]:
     try:
         with open(path, encoding="utf-8") as fh:
             archive = json.load(fh)
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, ValueError, RecursionError) as exc:  # ValueError: bad JSON, or bytes that are not UTF-8
         raise DataError(path, f"cannot read map archive: {exc}") from exc
     if not isinstance(archive, dict):
         raise DataError(path, "map archive is not a JSON object")

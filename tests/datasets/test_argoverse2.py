@@ -578,3 +578,91 @@ def test_sensor_text_where_numbers_are_due(tmp_path, log_dir):
     with pytest.raises(DataError, match="numeric") as err:
         av2.read_sensor_log(folder)
     assert (err.value.file, err.value.record, err.value.field) == (str(folder / "annotations.feather"), None, "tx_m")
+
+
+# ---------------------------------------------------------------------------------------------
+# found by fuzzing (tests/datasets/test_fuzz_loaders.py)
+
+
+def test_a_corrupt_feather_offset_is_a_data_error_not_a_crash(tmp_path, log_dir):
+    # A flipped byte in a string column's offsets made pyarrow read outside the buffer: a
+    # segmentation fault that killed the process. Read in a child process, so a crash fails this test
+    # instead of ending the run.
+    import struct
+    import subprocess
+    import sys
+
+    annotations = feather.read_table(log_dir / "annotations.feather")
+    folder = _bad_log(tmp_path, log_dir)
+    feather.write_feather(annotations, folder / "annotations.feather", compression="uncompressed")
+    data = bytearray((folder / "annotations.feather").read_bytes())
+    offsets = annotations.column("category").combine_chunks().buffers()[1].to_pybytes()
+    at = data.find(offsets[:64])
+    assert at > 0
+    data[at + 400 : at + 404] = struct.pack("<i", 2**31 - 16)  # slot 100 points 2 GB past the strings
+    (folder / "annotations.feather").write_bytes(bytes(data))
+    code = (
+        "import sys\nfrom navsds.datasets import DataError, iter_scenes\n"
+        f"try:\n    list(iter_scenes({str(folder)!r}))\nexcept DataError as err:\n    print(err)\n"
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, f"the read crashed (exit {run.returncode}): {run.stderr[-500:]}"
+    assert "annotations.feather" in run.stdout and "offset" in run.stdout
+
+
+def test_a_huge_num_timestamps_is_refused_before_allocating(tmp_path, scenario_file):
+    table = pq.read_table(scenario_file)
+    table = _replace(table, "num_timestamps", [10**12] * table.num_rows)
+    with pytest.raises(DataError) as err:
+        av2.read_scenario(_bad_scenario(tmp_path, scenario_file, table))
+    assert err.value.field == "num_timestamps" and "agent-steps" in err.value.problem
+
+
+def test_two_ego_poses_at_one_timestamp_are_refused(tmp_path, log_dir):
+    poses = feather.read_table(log_dir / "city_SE3_egovehicle.feather")
+    poses = pa.concat_tables([poses, poses.slice(7, 1)])  # which of the two is the pose?
+    with pytest.raises(DataError) as err:
+        av2.read_sensor_log(_bad_log(tmp_path, log_dir, poses=poses))
+    assert err.value.file.endswith("city_SE3_egovehicle.feather")
+    assert (err.value.record, err.value.field) == (poses.num_rows - 1, "timestamp_ns")
+
+
+def test_a_map_archive_that_is_not_utf8_is_a_data_error(tmp_path, scenario_dir):
+    folder = tmp_path / SCENARIO_ID
+    shutil.copytree(scenario_dir, folder)
+    archive = next(folder.glob("log_map_archive_*.json"))
+    archive.write_bytes(b"\xfb" + archive.read_bytes()[1:])
+    with pytest.raises(DataError) as err:
+        list(av2.read_source(folder))
+    assert err.value.file == str(archive) and "map archive" in err.value.problem
+
+
+def test_an_object_category_outside_0_to_3_is_refused(tmp_path, scenario_file):
+    table = pq.read_table(scenario_file)
+    categories = table.column("object_category").to_pylist()
+    table = _replace(table, "object_category", [7 if c == categories[0] else c for c in categories])
+    with pytest.raises(DataError) as err:
+        av2.read_scenario(_bad_scenario(tmp_path, scenario_file, table))
+    assert err.value.field == "object_category" and "outside 0..3" in err.value.problem
+
+
+def test_a_negative_lidar_count_or_box_size_is_refused(tmp_path, log_dir):
+    annotations = feather.read_table(log_dir / "annotations.feather")
+    for name, value, field in (("num_interior_pts", -7, "num_interior_pts"), ("length_m", -4.5, "extents")):
+        values = annotations.column(name).to_pylist()
+        values[11] = value
+        (tmp_path / name).mkdir()
+        folder = _bad_log(tmp_path / name, log_dir, annotations=_replace(annotations, name, values))
+        with pytest.raises(DataError) as err:
+            av2.read_sensor_log(folder)
+        assert err.value.field == field, name
+
+
+def test_a_sensor_log_missing_one_of_its_tables_is_refused_not_passed_over(tmp_path, log_dir):
+    # before: a folder with annotations.feather but no pose file was no source, so walked and skipped
+    folder = _bad_log(tmp_path, log_dir)
+    (folder / "city_SE3_egovehicle.feather").unlink()
+    assert av2.is_source(folder)
+    with pytest.raises(DataError) as err:
+        list(iter_scenes(tmp_path))
+    assert err.value.file == str(folder) and "city_SE3_egovehicle.feather" in err.value.problem
