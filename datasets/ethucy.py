@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from navsds.datasets.errors import DataError
-from navsds.datasets.types import AgentTracks, Scene, make_tracks
+from navsds.datasets.types import AgentTracks, Scene, check_grid, make_tracks
 
 logger = logging.getLogger(__name__)
 
@@ -146,10 +146,14 @@ def read_source(path: Path) -> Iterator[Scene]:
 
     unique_frames = np.unique(frames)
     stride = _frame_stride(path, frames, unique_frames, lines)
-    steps = np.rint((frames - unique_frames[0]) / stride).astype(np.int64)
+    ped_ids, agent = np.unique(peds, return_inverse=True)
+    span = np.rint((frames - unique_frames[0]) / stride)
+    last = int(np.argmax(span))
+    # a stray frame id far off the others would make a grid of empty steps too big to allocate
+    check_grid(path, int(lines[last]), ped_ids.size, span[last] + 1, "frame_id")
+    steps = span.astype(np.int64)
     num_steps = int(steps.max()) + 1
 
-    ped_ids, agent = np.unique(peds, return_inverse=True)
     num_agents = ped_ids.size
     cell = agent * num_steps + steps
     order = np.argsort(cell, kind="stable")

@@ -381,3 +381,19 @@ def test_empty_file(tmp_path, text):
     with pytest.raises(DataError, match="empty") as info:
         read_one(path)
     assert (info.value.file, info.value.record, info.value.field) == (str(path), None, None)
+
+
+# ---------------------------------------------------------------------------------------------
+# Found by fuzzing (tests/datasets/test_fuzz_loaders.py)
+
+
+@pytest.mark.parametrize("frame", ["10000000000.0", "1e301"])
+def test_a_frame_id_far_off_the_others_is_refused_before_allocating(tmp_path, frame):
+    # one stray frame id made a grid of 10**9 empty steps: 730 GB asked of numpy (1e301 overflowed the
+    # step index first)
+    rows = rows_text([(0, 1, 1.0, 2.0), (10, 1, 1.5, 2.0), (10, 2, 3.0, 4.0)])
+    path = write(tmp_path, rows + f"{frame}\t2\t3.0\t4.0\n")
+    with pytest.raises(DataError) as info:
+        read_one(path)
+    assert (info.value.file, info.value.record, info.value.field) == (str(path), 4, "frame_id")
+    assert "agent-steps" in info.value.problem
