@@ -5,6 +5,7 @@ arbitrary code when loaded (:doc:`/data`)."""
 from __future__ import annotations
 
 import importlib
+import io
 import logging
 import os
 import pickle
@@ -47,10 +48,17 @@ def _allowed_globals() -> dict[tuple[str, str], Callable[..., Any]]:
         ("numpy", "ndarray"): np.ndarray,
         ("numpy", "dtype"): np.dtype,
     }
+    def reconstruct(subtype: type, shape: Any, dtype: Any) -> np.ndarray:
+        # numpy pickles an array as an empty one filled by __setstate__ from its bytes (whose size
+        # numpy checks); a non-empty shape here would allocate whatever size the file names
+        if subtype is not np.ndarray or tuple(shape) != (0,):
+            raise pickle.UnpicklingError(f"_reconstruct of {subtype!r} with shape {shape!r}, not numpy's (0,)")
+        return core_multiarray._reconstruct(subtype, shape, dtype)
+
     for core in ("numpy.core", "numpy._core"):
         # _reconstruct + ndarray.__setstate__ is how arrays pickle up to protocol 4; scalar is how
         # numpy scalars pickle; _frombuffer is how contiguous arrays pickle under protocol 5.
-        allowed[(f"{core}.multiarray", "_reconstruct")] = core_multiarray._reconstruct
+        allowed[(f"{core}.multiarray", "_reconstruct")] = reconstruct
         allowed[(f"{core}.multiarray", "scalar")] = core_multiarray.scalar
         allowed[(f"{core}.numeric", "_frombuffer")] = core_numeric._frombuffer
     for container in (dict, list, tuple, set, frozenset):
@@ -58,8 +66,14 @@ def _allowed_globals() -> dict[tuple[str, str], Callable[..., Any]]:
     return allowed
 
 
-class _RestrictedUnpickler(pickle.Unpickler):
-    """An Unpickler that resolves only :func:`_allowed_globals` and refuses any other global."""
+class _RestrictedUnpickler(pickle._Unpickler):
+    """An Unpickler that resolves only :func:`_allowed_globals` and refuses any other global.
+
+    Python's own unpickler, not the C one: the C unpickler grows its memo to twice the largest
+    index a file names and zero-fills it, so one flipped byte (``LONG_BINPUT 2266851476``, found by
+    fuzzing) has it write 36 GB; this one keeps the memo in a dict. It is slower (about 35 ms for a
+    650 KB scene against 6 ms), which reading the scene and its checks dwarf only on large files.
+    """
 
     def __init__(self, file: BinaryIO, source: str | os.PathLike[str]) -> None:
         super().__init__(file)
@@ -81,13 +95,30 @@ def restricted_load(path: str | os.PathLike[str]) -> object:
         DataError: the pickle references any other global (it is refused before being called,
             field ``"pickle"``), or the file is not a readable pickle.
     """
-    with open(path, "rb") as fh:
-        try:
-            return _RestrictedUnpickler(fh, path).load()
-        except DataError:
-            raise
-        except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError) as exc:
-            raise DataError(path, f"not a readable pickle: {exc!r}", field="pickle") from exc
+    # From memory, not the file: a corrupt length field then meets the end of the bytes instead of
+    # asking the file for terabytes.
+    data = Path(path).read_bytes()
+    try:
+        return _RestrictedUnpickler(io.BytesIO(data), path).load()
+    except DataError:
+        raise
+    except (
+        pickle.UnpicklingError,
+        EOFError,
+        ValueError,
+        TypeError,
+        AttributeError,
+        IndexError,
+        KeyError,  # a memo reference that was never stored
+        OverflowError,  # a frame or item length beyond the platform's sizes
+    ) as exc:
+        raise DataError(path, f"not a readable pickle: {exc!r}", field="pickle") from exc
+    except MemoryError:
+        # every size the file names is checked against its bytes (the memo is a dict, arrays start
+        # empty); a file of a few MB that still asks for more memory than the host has is corrupt
+        raise DataError(
+            path, f"not a readable pickle: its {len(data)} bytes ask for more memory than the host has", field="pickle"
+        ) from None
 
 
 def is_source(path: Path) -> bool:

@@ -335,3 +335,62 @@ def test_map_feature_without_points(raw: dict, tmp_path: Path) -> None:
     raw["map_features"][fid].pop("polygon", None)
     err = fails(dump(tmp_path, raw))
     assert (err.record, err.field) == (f"map_features/{fid}", "polyline")
+
+
+# --- found by fuzzing (tests/datasets/test_fuzz_loaders.py) ------------------------------------
+
+
+def test_a_pickle_frame_longer_than_the_platform_allows_is_a_data_error(folder: Path, tmp_path: Path) -> None:
+    # protocol 4 opens with FRAME and an 8-byte length: one past sys.maxsize raised OverflowError
+    data = bytearray((folder / SMALL).read_bytes())
+    assert data[2] == pickle.FRAME[0]
+    data[3:11] = (2**63 + 5).to_bytes(8, "little")
+    path = tmp_path / "frame.pkl"
+    path.write_bytes(bytes(data))
+    assert fails(path).field == "pickle"
+
+
+def test_a_memo_index_of_billions_is_refused_without_allocating_its_memo(folder: Path, tmp_path: Path) -> None:
+    # The flipped byte the fuzzer found: BININT1 0 + BINPUT ... becomes LONG_BINPUT 2266851476, which
+    # made the C unpickler grow its memo to 4.5 billion entries and zero-fill them (36 GB: a
+    # MemoryError here, a machine swapping where that much can be had). Now the memo is a dict and the
+    # index costs nothing: the pickle fails on the bytes that follow it.
+    import tracemalloc
+
+    data = bytearray((folder / SMALL).read_bytes())
+    assert data[11059] == 0x85
+    data[11059] = 0x72  # LONG_BINPUT
+    path = tmp_path / "memo.pkl"
+    path.write_bytes(bytes(data))
+    tracemalloc.start()
+    try:
+        err = fails(path)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert err.field == "pickle"
+    assert peak < 100 * 2**20, f"reading a 650 KB pickle took {peak / 2**20:.0f} MB"
+
+
+def test_an_array_rebuilt_at_a_size_the_file_names_is_refused(tmp_path: Path) -> None:
+    # numpy builds arrays empty and fills them from their bytes; a _reconstruct of a named size would
+    # allocate it before any check
+    import numpy._core.multiarray as multiarray
+
+    class Huge:
+        def __reduce__(self):
+            return (multiarray._reconstruct, (np.ndarray, (2**40,), b"b"))
+
+    path = tmp_path / "huge.pkl"
+    path.write_bytes(pickle.dumps({"tracks": Huge()}, protocol=4))
+    err = fails(path)
+    assert err.field == "pickle" and "(0,)" in err.problem
+
+
+def test_a_negative_box_size_is_refused(raw: dict, tmp_path: Path) -> None:
+    track = some_track(raw)
+    state = raw["tracks"][track]["state"]
+    step = int(np.flatnonzero(state["valid"])[0])
+    state["width"][step] = -state["width"][step]  # one flipped sign bit
+    err = fails(dump(tmp_path, raw))
+    assert err.field == "extents"
