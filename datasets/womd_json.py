@@ -214,13 +214,31 @@ def _steps(path: Path, record: int, name: str, seq: Any, keys: tuple[str, ...] |
     if len(seq) != t:
         raise DataError(path, f"expected {t} steps (as in 'valid'), got {len(seq)}", record=record, field=name)
     if keys is None:
-        return seq
-    try:
-        return [tuple(step[k] for k in keys) for step in seq]
-    except (KeyError, TypeError) as exc:
-        raise DataError(
-            path, f"every step must be an object with {', '.join(keys)} ({exc!r})", record=record, field=name
-        ) from None
+        rows = seq
+    else:
+        try:
+            rows = [tuple(step[k] for k in keys) for step in seq]
+        except (KeyError, TypeError) as exc:
+            raise DataError(
+                path, f"every step must be an object with {', '.join(keys)} ({exc!r})", record=record, field=name
+            ) from None
+    if name != "valid":
+        _check_numbers(path, record, name, rows)
+    return rows
+
+
+def _is_number(value: Any) -> bool:
+    # JSON numbers only: numpy would read true as 1.0 and "2.5" as 2.5 without a word
+    return type(value) is float or type(value) is int
+
+
+def _check_numbers(path: Path, record: int | str, name: str, rows: Sequence[Any]) -> None:
+    """Refuse a per-step value that is not a JSON number or null (null at a valid step becomes NaN,
+    which the finite check then reports)."""
+    for s, row in enumerate(rows):
+        for value in row if isinstance(row, tuple) else (row,):
+            if value is not None and not _is_number(value):
+                raise DataError(path, f"step {s}: expected a number, got {value!r}", record=record, field=name)
 
 
 def _object_columns(path: Path, objects: Sequence[Any], nocturne: bool = False) -> dict[str, np.ndarray]:
@@ -237,12 +255,19 @@ def _object_columns(path: Path, objects: Sequence[Any], nocturne: bool = False) 
         rows["velocity"].append(_steps(path, i, "velocity", _require(path, obj, "velocity", i), ("x", "y"), t))
         rows["heading"].append(_steps(path, i, "heading", _require(path, obj, "heading", i), None, t))
         height = obj.get("height", 0.0) if nocturne else _require(path, obj, "height", i)
-        rows["extent"].append((_require(path, obj, "length", i), _require(path, obj, "width", i), height))
+        size = (_require(path, obj, "length", i), _require(path, obj, "width", i), height)
+        for key, value in zip(("length", "width", "height"), size, strict=True):
+            if not _is_number(value):
+                raise DataError(path, f"expected a number, got {value!r}", record=i, field=key)
+        rows["extent"].append(size)
         kind = _require(path, obj, "type", i)
         if not isinstance(kind, str) or kind.lower() not in KNOWN_TYPES:
             raise DataError(path, f"unknown object type {kind!r}; known: {sorted(KNOWN_TYPES)}", record=i, field="type")
         rows["type"].append(kind.lower())
-        rows["id"].append(obj.get("id", i) if nocturne else _require(path, obj, "id", i))
+        track_id = obj.get("id", i) if nocturne else _require(path, obj, "id", i)
+        if type(track_id) not in (int, str):
+            raise DataError(path, f"expected an integer or a string, got {track_id!r}", record=i, field="id")
+        rows["id"].append(track_id)
     if nocturne:
         has_id = ["id" in obj for obj in objects]
         if any(has_id) and not all(has_id):
@@ -259,7 +284,7 @@ def _object_columns(path: Path, objects: Sequence[Any], nocturne: bool = False) 
         try:
             # JSON null becomes NaN here, which the finite check then reports at valid steps.
             out[name] = np.array(rows[name], dtype=dtype)
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:  # OverflowError: an integer beyond float range
             bad = _first_non_numeric(rows[name], allow_bool=name == "valid")
             raise DataError(
                 path,
@@ -289,7 +314,7 @@ def _first_non_numeric(rows: list, allow_bool: bool) -> int | None:
     for i, row in enumerate(rows):
         try:
             np.array(row, dtype=bool if allow_bool else float)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             return i
     return None
 
@@ -347,6 +372,8 @@ def _map_features(path: Path, roads: Any, ids_optional: bool = False) -> tuple[M
     for j, road in enumerate(roads):
         record = f"roads[{j}]"
         kind = _require(path, road, "type", record)
+        if not isinstance(kind, str):
+            raise DataError(path, f"expected a string, got {kind!r}", record=record, field="type")
         fid = road.get("id", road.get("map_element_id", j if ids_optional else None))
         if fid is None:
             raise DataError(path, "missing", record=record, field="id")
@@ -354,8 +381,12 @@ def _map_features(path: Path, roads: Any, ids_optional: bool = False) -> tuple[M
         if not isinstance(geometry, list) or not geometry:
             raise DataError(path, "expected a non-empty list of points", record=record, field="geometry")
         try:
-            points = np.array([(p["x"], p["y"]) for p in geometry], dtype=np.float64)
-        except (KeyError, TypeError, ValueError) as exc:
+            pairs = [(p["x"], p["y"]) for p in geometry]
+            bad = next((xy for xy in pairs if not (_is_number(xy[0]) and _is_number(xy[1]))), None)
+            if bad is not None:
+                raise TypeError(f"not a pair of numbers: {bad!r}")
+            points = np.array(pairs, dtype=np.float64)
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:
             raise DataError(
                 path,
                 f"every point must be an object with numeric x, y ({exc!r})",

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import math
 from collections import Counter
 from pathlib import Path
 
@@ -12,8 +13,11 @@ import numpy as np
 import pytest
 
 from navsds.datasets import DataError, iter_scenes, womd_json
+from navsds.datasets.scene_checks import NO_EGO, occlusion_problem
+from navsds.datasets.selection import select_trajectories
 from navsds.datasets.sources import FORMAT_MODULES
 from navsds.datasets.types import wrap_angle
+from navsds.datasets.womd_json import SENTINEL
 
 pytestmark = pytest.mark.real_data
 
@@ -303,3 +307,101 @@ def test_top_level_not_an_object(tmp_path: Path) -> None:
     path.write_text("[1, 2, 3]")
     err = fails(path)
     assert (err.file, err.record, err.field) == (str(path), None, None)
+
+
+# --- found by fuzzing (tests/datasets/test_fuzz_loaders.py) ------------------------------------
+
+
+@pytest.mark.parametrize("value", [True, "12.5", [1.0]], ids=["true", "string", "list"])
+def test_json_true_or_a_string_where_a_number_is_due_is_refused(raw: dict, tmp_path: Path, value) -> None:
+    # numpy read true as 1.0 and "12.5" as 12.5 without a word: a position moved, silently
+    obj = raw["objects"][6]
+    step = first_valid_step(obj)
+    obj["position"][step]["x"] = value
+    err = fails(dump(tmp_path, raw))
+    assert (err.record, err.field) == (6, "position") and f"step {step}" in err.problem
+    raw["objects"][6]["position"][step]["x"] = 1.0
+    raw["objects"][2]["width"] = "2.0"
+    assert (fails(dump(tmp_path, raw)).record, fails(dump(tmp_path, raw)).field) == (2, "width")
+
+
+def test_a_json_integer_beyond_float_range_is_a_data_error(raw: dict, tmp_path: Path) -> None:
+    # json reads 1e400 written as an integer exactly; numpy's float conversion raised OverflowError
+    obj = raw["objects"][6]
+    obj["heading"][first_valid_step(obj)] = 10**400
+    err = fails(dump(tmp_path, raw))
+    assert (err.record, err.field) == (6, "heading")
+
+
+def test_a_track_id_used_twice_is_refused(raw: dict, tmp_path: Path) -> None:
+    raw["objects"][9]["id"] = raw["objects"][3]["id"]
+    err = fails(dump(tmp_path, raw))
+    assert err.field == "id" and "agents 3 and 9" in err.problem
+
+
+# --- the Nocturne layout (the conversion a real file goes through: tests/datasets/conftest.py) -----
+
+
+def test_a_nocturne_file_reads_as_its_gpudrive_original(folder: Path, raw: dict, tmp_path: Path, nocturne_layout):
+    original = read_one(folder / SMALL)
+    path = dump(tmp_path, nocturne_layout(raw, SMALL), "scenario.json")
+    scene = read_one(path)
+    tracks, want = scene.tracks, original.tracks
+    assert scene.id == SMALL and scene.current_index == 10 and tracks.dt == 0.1
+    # SOURCE.md: 15 vehicles, 5 of them valid at all 91 steps, 177 road features
+    assert dict(Counter(tracks.types)) == {"vehicle": 15} and int(tracks.fully_valid(91).sum()) == 5
+    np.testing.assert_array_equal(tracks.valid, want.valid)
+    np.testing.assert_array_equal(tracks.positions, want.positions)
+    np.testing.assert_array_equal(tracks.velocities, want.velocities)
+    # degrees back to radians: the original's headings to rounding
+    np.testing.assert_allclose(wrap_angle(tracks.headings - want.headings), 0.0, atol=1e-12)
+    obj = raw["objects"][0]
+    assert obj["valid"][0] and obj["heading"][0] == pytest.approx(-1.6920893828021448)
+    assert nocturne_layout(raw, SMALL)["objects"][0]["heading"][0] == pytest.approx(-96.9495, abs=1e-4)
+    assert tracks.headings[0, 0] == pytest.approx(-1.6920893828021448, abs=1e-12)
+    # no height in the layout: length and width kept, height 0 (unknown)
+    np.testing.assert_array_equal(tracks.extents[..., :2], want.extents[..., :2])
+    assert not tracks.extents[..., 2].any() and tracks.has_extent.all()
+    # no ids: the objects' indices; no ego: None, never guessed; nothing to predict
+    assert list(tracks.ids) == [str(i) for i in range(15)]
+    assert tracks.ego_index is None and not tracks.predict.any()
+    assert len(scene.map_features) == 177
+    assert [f.kind for f in scene.map_features] == [f.kind for f in original.map_features]
+    assert [f.id for f in scene.map_features[:3]] == ["0", "1", "2"]
+    for got, exp in zip(scene.map_features, original.map_features, strict=True):
+        np.testing.assert_array_equal(got.points, exp.points)
+
+
+def test_a_nocturne_scene_serves_prediction_and_says_why_not_occlusion(raw: dict, tmp_path: Path, nocturne_layout):
+    scene = read_one(dump(tmp_path, nocturne_layout(raw, SMALL), "scenario.json"))
+    assert len(select_trajectories([scene], "vehicle")) == 5
+    assert occlusion_problem(scene) == NO_EGO
+
+
+def test_nocturne_ego_flag_and_ids_where_a_file_has_them(raw: dict, tmp_path: Path, nocturne_layout) -> None:
+    data = nocturne_layout(raw, SMALL)
+    data["objects"][14]["is_av"] = True  # the SDC of the original
+    for i, obj in enumerate(data["objects"]):
+        obj["id"] = 100 + i
+    tracks = read_one(dump(tmp_path, data)).tracks
+    assert tracks.ego_index == 14 and tracks.ids[14] == "114"
+    del data["objects"][3]["id"]  # ids on some objects only: which is which?
+    err = fails(dump(tmp_path, data))
+    assert (err.record, err.field) == (3, "id")
+    data["objects"][3]["id"] = 103
+    data["objects"][2]["is_av"] = True
+    assert fails(dump(tmp_path, data)).field == "is_av"
+
+
+def test_a_nocturne_heading_is_read_in_degrees_at_valid_steps_only(raw: dict, tmp_path: Path, nocturne_layout) -> None:
+    data = nocturne_layout(raw, SMALL)
+    obj = data["objects"][6]
+    step = first_valid_step(obj)
+    obj["heading"][step] = 90.0
+    invalid = obj["valid"].index(False) if False in obj["valid"] else None
+    tracks = read_one(dump(tmp_path, data)).tracks
+    assert tracks.headings[6, step] == pytest.approx(math.pi / 2)
+    if invalid is not None:
+        assert tracks.headings[6, invalid] == 0.0
+    obj["heading"][step] = SENTINEL  # the sentinel at a valid step is refused, as in GPUDrive's layout
+    assert (fails(dump(tmp_path, data)).record, fails(dump(tmp_path, data)).field) == (6, "heading")
