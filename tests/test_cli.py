@@ -1,6 +1,8 @@
 """`navsds data summary` prints the counts of summarize(), as text or one JSON object."""
 
 import json
+import logging
+import shutil
 
 import pytest
 
@@ -98,3 +100,84 @@ def test_summary_of_eth_ucy_full_scene_files(capsys, shared_data):
     assert (s["scenes"], s["dt"]) == (8, 0.4)
     # pedestrian ids per file: 360 + 389 + 148 + 204 + 137 + 415 + 434 + 118
     assert _agents(s) == {"pedestrian": 2205}
+
+
+# --- every path accounted for (issue 30): errors, skips and exit codes -----------------------------
+
+
+@pytest.fixture
+def gpudrive_copy(shared_data, tmp_path):
+    """A folder with one real GPUDrive scenario and a copy of it cut short (a broken download)."""
+    folder = tmp_path / "scenes"
+    folder.mkdir()
+    shutil.copyfile(shared_data("womd_gpudrive_json") / "tfrecord-00002-of-01000_407.json", folder / "good.json")
+    (folder / "broken.json").write_bytes((folder / "good.json").read_bytes()[:20])
+    (folder / "SOURCE.md").write_text("# where these come from\n")
+    return folder
+
+
+@pytest.mark.real_data
+@pytest.mark.parametrize("extra", [[], ["--format", "womd-json"]], ids=["auto", "womd-json"])
+def test_summary_of_a_broken_json_is_an_error_naming_it(capsys, gpudrive_copy, extra):
+    # before: "scenes: 0" and exit 0, for a malformed and for an empty file alike
+    for name, text in (("broken.json", None), ("empty.json", "")):
+        path = gpudrive_copy / name
+        if text is not None:
+            path.write_text(text)
+        assert main(["data", "summary", str(path), *extra]) == 2
+        captured = capsys.readouterr()
+        assert captured.out == "" and f"navsds: error: {path}: " in captured.err
+
+
+@pytest.mark.real_data
+def test_summary_of_a_folder_with_a_broken_file_fails_and_skip_bad_reports_it(capsys, gpudrive_copy):
+    # before: 1 scene and exit 0, with no word about the broken file
+    assert main(["data", "summary", str(gpudrive_copy), "--json"]) == 2
+    assert "broken.json: malformed JSON" in capsys.readouterr().err
+    assert main(["data", "summary", str(gpudrive_copy), "--json", "--skip-bad"]) == 3
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)
+    assert summary["scenes"] == 1 and summary["types"] == {"vehicle": {"agents": 15, "fully_valid": 5}}
+    (skipped,) = summary["skipped_bad"]
+    assert skipped["path"] == str(gpudrive_copy / "broken.json") and skipped["reason"].startswith("malformed JSON")
+    assert "skipped 1 unreadable file" in captured.err
+    assert main(["data", "summary", str(gpudrive_copy), "--skip-bad"]) == 3
+    text = capsys.readouterr().out
+    assert "skipped as unreadable (--skip-bad): 1" in text and "broken.json: malformed JSON" in text
+
+
+@pytest.mark.real_data
+def test_a_named_file_no_reader_recognises_is_an_error(capsys, gpudrive_copy):
+    assert main(["data", "summary", str(gpudrive_copy / "SOURCE.md")]) == 2
+    assert "no reader recognises this file (documentation)" in capsys.readouterr().err
+
+
+@pytest.mark.real_data
+def test_summary_lists_the_files_passed_over_at_debug_level(caplog, gpudrive_copy):
+    (gpudrive_copy / "broken.json").unlink()
+    try:
+        assert main(["-vv", "data", "summary", str(gpudrive_copy)]) == 0
+    finally:
+        logging.getLogger("navsds").setLevel(logging.NOTSET)  # -vv set it for the process
+    debug = [r.getMessage() for r in caplog.records if r.levelno == logging.DEBUG]
+    assert f"{gpudrive_copy / 'SOURCE.md'}: passed over: documentation" in debug
+
+
+@pytest.mark.real_data
+def test_table1_on_a_broken_json_names_the_file_not_a_missing_trajectory(capsys, gpudrive_copy, tmp_path):
+    # before: "no fully valid vehicle trajectory", long after the file had vanished
+    code = main(["table1", "--data", str(gpudrive_copy / "broken.json"), "--out", str(tmp_path / "t1")])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert str(gpudrive_copy / "broken.json") in err and "malformed JSON" in err and "trajector" not in err
+
+
+@pytest.mark.real_data
+def test_summary_counts_the_scenes_occlusion_reasoning_can_use(capsys, shared_data):
+    assert _summary(capsys, shared_data("womd_gpudrive_json"))["occlusion"] == {"usable": 4}
+    assert _summary(capsys, shared_data("eth_ucy") / "datasets" / "raw" / "all_data")["occlusion"] == {
+        "usable": 0,
+        "no_ego": 8,
+    }
+    # the motion-forecasting scenario gives no box sizes; the sensor log does
+    assert _summary(capsys, shared_data("argoverse2"))["occlusion"] == {"usable": 1, "no_occluders": 1}
