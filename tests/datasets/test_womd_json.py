@@ -339,7 +339,7 @@ def test_a_track_id_used_twice_is_refused(raw: dict, tmp_path: Path) -> None:
     assert err.field == "id" and "agents 3 and 9" in err.problem
 
 
-# --- the Nocturne layout (the conversion a real file goes through: tests/datasets/conftest.py) -----
+# --- the Nocturne layout (the conversion a real file goes through: tests/conftest.py) -----
 
 
 def test_a_nocturne_file_reads_as_its_gpudrive_original(folder: Path, raw: dict, tmp_path: Path, nocturne_layout):
