@@ -4,6 +4,7 @@ per-scene numbers (which checks the protocol end to end on the real files), and 
 from __future__ import annotations
 
 import csv
+import shutil
 
 import jax
 import numpy as np
@@ -150,3 +151,21 @@ def test_bad_settings_are_named():
         ETHUCYConfig(hdr_draws=0)
     with pytest.raises(ValueError, match="max_train_windows"):
         ETHUCYConfig(max_train_windows=0)
+
+
+def test_a_broken_split_file_stops_the_run_or_is_skipped_and_reported(eth_ucy, tmp_path, capsys):
+    from navsds.cli import main
+
+    root = tmp_path / "eth_ucy"
+    shutil.copytree(eth_ucy / "datasets" / "hotel", root / "datasets" / "hotel")
+    broken = root / "datasets" / "hotel" / "train" / "crowds_zara01_train.txt"
+    lines = broken.read_text().splitlines(keepends=True)
+    broken.write_text("".join(lines[:175]) + "1750.0\t3.0\tnan\t2.0\n")  # a bad row after 175 real ones
+    args = ["ethucy", "--data", str(root), "--scenes", "hotel", "--models", "CV", "--out", str(tmp_path / "out")]
+    assert main(args) == 2
+    assert f"{broken}: record 176: field 'x': non-finite value" in capsys.readouterr().err
+    assert main([*args, "--skip-bad"]) == 3
+    md = (tmp_path / "out" / "ethucy.md").read_text()
+    assert "1 skipped as unreadable (--skip-bad):" in md and f"{broken}: record 176" in md
+    written = {(r["scene"], r["mode"]) for r in csv.DictReader(open(tmp_path / "out" / "ethucy.csv", newline=""))}
+    assert ("hotel", "single") in written

@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 from navsds.cli import main
+from navsds.datasets import iter_scenes
+from navsds.datasets.summary import summarize
 from navsds.datasets.synthetic import generate_scenes
 from navsds.evaluation.experiments.table1 import (
     CSV_COLUMNS,
@@ -157,3 +159,44 @@ def test_cli_runs_on_synthetic_scenes(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "## pedestrians — horizon paper" in out and "table1.csv" in out
     assert (tmp_path / "table1.csv").exists()
+
+
+# --- data without an ego, and files skipped as unreadable (issue 30) -------------------------------
+
+
+@pytest.fixture
+def nocturne_folder(shared_data, tmp_path, nocturne_layout):
+    """The four real WOMD scenarios in Nocturne's layout (no ego, no ids), and a broken copy."""
+    import json
+
+    folder = tmp_path / "nocturne"
+    folder.mkdir()
+    for path in sorted(shared_data("womd_gpudrive_json").glob("*.json")):
+        (folder / path.name).write_text(json.dumps(nocturne_layout(json.loads(path.read_text()), path.name)))
+    (folder / "zz_cut.json").write_bytes((folder / path.name).read_bytes()[:1000])
+    return folder
+
+
+@pytest.mark.real_data
+def test_scenes_without_an_ego_serve_table1_and_the_skipped_file_is_reported(
+    nocturne_folder, shared_data, tmp_path, capsys
+):
+    out = tmp_path / "t1"
+    args = ["table1", "--data", str(nocturne_folder), "--out", str(out), "--quick", "--agent-types", "vehicle"]
+    # the cGMM conditions on the ego's frame: refused up front, naming the scenes and why
+    assert main([*args, "--skip-bad", "--models", "GMM", "cGMM"]) == 2
+    err = capsys.readouterr().err
+    assert "the cGMM conditions on" in err and "4 of 4 scenes have none" in err and "no ego track" in err
+    assert not (out / "table1.csv").exists()
+    # without --skip-bad the broken file stops the run; with it, the run is done (exit 3) and says which
+    assert main([*args, "--models", "rSLDS"]) == 2
+    assert "zz_cut.json" in capsys.readouterr().err
+    assert main([*args, "--models", "rSLDS", "--skip-bad"]) == 3
+    rows = read_csv(out / "table1.csv")
+    assert {r["model"] for r in rows} == {"rSLDS"} and all(np.isfinite(float(r["value"])) for r in rows)
+    # every vehicle valid at all 91 steps in the GPUDrive originals: none lost with the ego and ids
+    originals = summarize(iter_scenes(shared_data("womd_gpudrive_json")))["types"]["vehicle"]["fully_valid"]
+    assert int(rows[0]["n_train"]) + int(rows[0]["n_test"]) == originals == 88
+    md = (out / "table1.md").read_text()
+    assert "Data: 4 scenes from 5 data files; 1 skipped as unreadable (--skip-bad):" in md
+    assert f"{nocturne_folder / 'zz_cut.json'}: malformed JSON" in md
