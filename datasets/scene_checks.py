@@ -11,9 +11,11 @@ import numpy as np
 
 from navsds.datasets.types import Scene
 
-#: The reasons :func:`occlusion_problem` gives, in the order it checks them.
+#: The reasons :func:`occlusion_problem` gives, in the order it checks them. The first: no ego.
 NO_EGO = "no ego track: the source records no self-driving car, so nothing says where the scene is seen from"
+#: No occluder: no vehicle but the ego has a length and width at a valid step.
 NO_OCCLUDERS = "no vehicle other than the ego has a box size, so nothing can occlude"
+#: No pedestrian (a reason only where pedestrians are needed).
 NO_PEDESTRIANS = "no pedestrians, so nobody can be hidden"
 
 
