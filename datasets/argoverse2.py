@@ -429,7 +429,7 @@ def quaternion_to_matrix(q: np.ndarray) -> np.ndarray:
     NaN, which make_tracks then reports as a non-finite heading.
     """
     q = np.asarray(q, dtype=np.float64)
-    with np.errstate(invalid="ignore", divide="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     w, x, y, z = np.moveaxis(q, -1, 0)
     return np.stack(

@@ -9,6 +9,7 @@ import io
 import logging
 import os
 import pickle
+import struct
 from collections.abc import Callable, Iterator, Mapping
 from functools import cache
 from pathlib import Path
@@ -111,6 +112,7 @@ def restricted_load(path: str | os.PathLike[str]) -> object:
         IndexError,
         KeyError,  # a memo reference that was never stored
         OverflowError,  # a frame or item length beyond the platform's sizes
+        struct.error,  # Python's unpickler meeting the end of the bytes inside an opcode's argument
     ) as exc:
         raise DataError(path, f"not a readable pickle: {exc!r}", field="pickle") from exc
     except MemoryError:

@@ -135,8 +135,10 @@ def scenario_to_scene(scenario: Any, *, source: str | Path, record: int | str | 
     if a == 0:
         raise fail("scenario has no tracks", "tracks")
     timestamps = np.asarray(scenario.timestamps_seconds, dtype=np.float64)
-    if timestamps.size and not (np.isfinite(timestamps).all() and (np.diff(timestamps) > 0).all()):
-        k = int(np.flatnonzero(~np.isfinite(timestamps) | np.r_[False, np.diff(timestamps) <= 0])[0])
+    with np.errstate(invalid="ignore"):  # inf - inf in a corrupt record: refused just below
+        steps = np.diff(timestamps)
+    if timestamps.size and not (np.isfinite(timestamps).all() and (steps > 0).all()):
+        k = int(np.flatnonzero(~np.isfinite(timestamps) | np.r_[False, ~(steps > 0)])[0])
         raise fail(f"timestamps must be finite and increase, got {timestamps[k]} at step {k}", "timestamps_seconds")
     counts = np.fromiter((len(tr.states) for tr in tracks), dtype=np.int64, count=a)
     t = len(timestamps) if len(timestamps) else int(counts.max())

@@ -394,3 +394,12 @@ def test_a_negative_box_size_is_refused(raw: dict, tmp_path: Path) -> None:
     state["width"][step] = -state["width"][step]  # one flipped sign bit
     err = fails(dump(tmp_path, raw))
     assert err.field == "extents"
+
+
+def test_a_pickle_cut_inside_an_opcode_argument_is_a_data_error(folder: Path, tmp_path: Path) -> None:
+    # Python's unpickler raised struct.error where the bytes ended inside a 4- or 8-byte argument
+    data = (folder / SMALL).read_bytes()
+    path = tmp_path / "cut.pkl"
+    for cut in (5, 7):  # inside FRAME's 8-byte length
+        path.write_bytes(data[:cut])
+        assert fails(path).field == "pickle"
