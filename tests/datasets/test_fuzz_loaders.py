@@ -41,7 +41,7 @@ pytestmark = pytest.mark.real_data
 
 #: Examples per test: bounded so the whole file stays within the suite's budget; a deeper run by
 #: hand: NAVSDS_FUZZ_EXAMPLES=2000 (the same seed, more examples).
-EXAMPLES = int(os.environ.get("NAVSDS_FUZZ_EXAMPLES", "30"))
+EXAMPLES = int(os.environ.get("NAVSDS_FUZZ_EXAMPLES", "50"))
 #: Seconds one read may take before it counts as a hang (the slowest real read takes ~0.2 s).
 LIMIT_S = 20.0
 
