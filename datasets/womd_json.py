@@ -30,8 +30,8 @@ SENTINEL = -10000.0
 #: The layouts read, and the fields that make each (the error for any other JSON lists them).
 LAYOUTS = {
     "GPUDrive": "scenario_id, objects, roads, metadata (sdc_track_index, tracks_to_predict); headings in radians",
-    "Nocturne": "objects and roads without scenario_id or metadata (name, tl_states); headings in degrees, "
-    "no track ids, no ego unless one object has is_av",
+    "Nocturne": "objects (without height) and roads, no scenario_id or metadata (name, tl_states); headings in "
+    "degrees, no track ids, no ego unless one object has is_av",
 }
 
 
@@ -48,15 +48,24 @@ def is_source(path: Path) -> bool:
 
 
 def layout_of(path: Path, data: Mapping[str, Any]) -> str:
-    """The layout of a parsed scenario file, by its top-level fields: "GPUDrive" when it has
-    ``scenario_id`` or ``metadata``, else "Nocturne" when it has ``objects`` and ``roads``.
+    """The layout of a parsed scenario file, by its fields: "GPUDrive" when it has ``scenario_id`` or
+    ``metadata``, else "Nocturne" when it has ``objects`` and ``roads`` and no object has a ``height``
+    (Nocturne's converter writes none, GPUDrive's always does: a GPUDrive file that lost its
+    ``scenario_id`` and ``metadata`` must not have its radians read as degrees).
 
     Raises:
-        DataError: neither, naming the keys the file has and the layouts read.
+        DataError: neither layout, naming the keys the file has and the layouts read; or GPUDrive's
+            objects without its top-level fields.
     """
     if "scenario_id" in data or "metadata" in data:
         return "GPUDrive"
     if "objects" in data and "roads" in data:
+        objects = data["objects"]
+        if isinstance(objects, list) and any(isinstance(o, Mapping) and "height" in o for o in objects):
+            raise DataError(
+                path, "missing, and metadata too: GPUDrive's objects (they have a height) without its fields",
+                field="scenario_id",
+            )
         return "Nocturne"
     keys = sorted(str(k) for k in data)
     shown = ", ".join(keys[:8]) + (", ..." if len(keys) > 8 else "")

@@ -405,3 +405,11 @@ def test_a_nocturne_heading_is_read_in_degrees_at_valid_steps_only(raw: dict, tm
         assert tracks.headings[6, invalid] == 0.0
     obj["heading"][step] = SENTINEL  # the sentinel at a valid step is refused, as in GPUDrive's layout
     assert (fails(dump(tmp_path, data)).record, fails(dump(tmp_path, data)).field) == (6, "heading")
+
+
+def test_a_gpudrive_file_without_its_top_level_fields_is_not_read_as_nocturne(raw: dict, tmp_path: Path) -> None:
+    # the layouts differ in their fields: objects with a height are GPUDrive's, whose headings are
+    # radians; reading them as Nocturne's degrees would shrink every heading 57-fold, silently
+    del raw["scenario_id"], raw["metadata"]
+    err = fails(dump(tmp_path, raw))
+    assert (err.record, err.field) == (None, "scenario_id") and "GPUDrive's objects" in err.problem
