@@ -58,10 +58,11 @@ def format_module(name: str) -> ModuleType:
         raise ValueError(f"unknown format {name!r}; choose one of {', '.join(FORMATS)}") from None
 
 
-def detect_format(path: Path) -> str | None:
-    """The name of the format whose data ``path`` looks like (by name and location), or None."""
+def detect_format(path: Path, named: bool = False) -> str | None:
+    """The name of the format whose data ``path`` looks like (by name and location), or None
+    (``named``: see :func:`pass_over_reason`)."""
     path = Path(path)
-    if pass_over_reason(path) is not None:
+    if pass_over_reason(path, named) is not None:
         return None
     for name in FORMAT_MODULES:
         if format_module(name).is_source(path):
@@ -69,16 +70,17 @@ def detect_format(path: Path) -> str | None:
     return None
 
 
-def pass_over_reason(path: Path) -> str | None:
+def pass_over_reason(path: Path, named: bool = False) -> str | None:
     """Why ``path`` is not data by rule, before any format is asked, or None.
 
-    The rules: hidden files and folders (``.git``, ``.DS_Store``, macOS ``._*`` forks); documentation
-    by its stem (:data:`DOCUMENTATION_STEMS`: ``README.txt``, ``SOURCE.md``, ``LICENSE``, ...); and the
-    companion files a format reads only together with its source (``companion(path)`` of each format
-    module: ScenarioNet's index pickles, AV2's map archives and log tables).
+    The rules: hidden files and folders (``.git``, ``.DS_Store``, macOS ``._*`` forks), except a path
+    the user ``named`` explicitly; documentation by its stem (:data:`DOCUMENTATION_STEMS`:
+    ``README.txt``, ``SOURCE.md``, ``LICENSE``, ...); and the companion files a format reads only
+    together with its source (``companion(path)`` of each format module: ScenarioNet's index
+    pickles, AV2's map archives and log tables).
     """
     path = Path(path)
-    if path.name.startswith("."):
+    if path.name.startswith(".") and not named:
         return "hidden"
     if path.is_file() and path.name.split(".")[0].lower() in DOCUMENTATION_STEMS:
         return "documentation"
@@ -179,12 +181,12 @@ def _formats_read(format: str) -> str:
     return "; ".join(f"{n}: {FORMAT_FILES[n]}" for n in names)
 
 
-def _classify(path: Path, format: str) -> tuple[str | None, str | None]:
+def _classify(path: Path, format: str, named: bool = False) -> tuple[str | None, str | None]:
     """(format claiming ``path``, None) or (None, the reason it is not a source of ``format``)."""
-    reason = pass_over_reason(path)
+    reason = pass_over_reason(path, named)
     if reason is not None:
         return None, reason
-    found = detect_format(path)
+    found = detect_format(path, named)
     if format == "auto" or found is None:
         if found is not None:
             return found, None
@@ -224,7 +226,7 @@ def iter_sources(
         found = 0
         passed_before = len(report.passed_over)
         for root in roots:
-            name, reason = _classify(root, format)
+            name, reason = _classify(root, format, named=not is_glob)
             if name is not None:
                 found += 1
                 yield name, root

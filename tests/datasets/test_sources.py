@@ -156,3 +156,11 @@ def test_the_pass_over_rules_are_by_name_only(data):
     assert pass_over_reason(data / "good.json") is None
     (data / "source.txt").write_text("0\t1\t2\t3\n")  # documentation by its stem, whatever it holds
     assert pass_over_reason(data / "source.txt") == "documentation"
+
+
+def test_a_hidden_name_is_passed_over_in_a_folder_but_read_when_named(data):
+    hidden = data / ".scene.json"
+    hidden.write_bytes((data / "good.json").read_bytes())
+    report = SourceReport()
+    assert len(list(iter_scenes(data, report=report))) == 1 and report.passed_over[0].reason == "hidden"
+    assert [s.id for s in iter_scenes(hidden)] == [GOOD_ID]
