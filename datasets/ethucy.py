@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from navsds.datasets.errors import DataError
-from navsds.datasets.types import AgentTracks, Scene, make_tracks
+from navsds.datasets.types import AgentTracks, Scene, check_grid, make_tracks
 
 logger = logging.getLogger(__name__)
 
@@ -28,37 +28,15 @@ SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
 SPLITS = ("train", "val", "test")
 
 
-def _first_line(path: Path) -> str | None:
-    try:
-        with path.open("rb") as f:
-            head = f.read(4096)
-    except OSError:
-        return None
-    try:
-        return head.decode("utf-8").splitlines()[0] if head else None
-    except (UnicodeDecodeError, IndexError):
-        return None
-
-
 def is_source(path: Path) -> bool:
-    """Whether ``path`` is an ETH/UCY text file: a ``.txt`` whose first line is 4 numbers.
+    """Whether ``path`` looks like an ETH/UCY text file: a regular ``*.txt`` file.
 
-    Reads at most 4 KiB, so a README or any other text file is turned down cheaply.
+    By name alone (documentation such as ``README.txt`` is passed over by the rule of
+    :func:`navsds.datasets.sources.pass_over_reason`): a ``.txt`` that is empty or not four numbers
+    a row is claimed all the same and refused by :func:`read_source` with the line that fails.
     """
     path = Path(path)
-    if path.suffix.lower() != ".txt" or not path.is_file():
-        return False
-    line = _first_line(path)
-    if line is None:
-        return False
-    parts = line.split()
-    if len(parts) != 4:
-        return False
-    try:
-        [float(p) for p in parts]
-    except ValueError:
-        return False
-    return True
+    return path.suffix.lower() == ".txt" and path.is_file()
 
 
 def _parse_rows(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -168,10 +146,14 @@ def read_source(path: Path) -> Iterator[Scene]:
 
     unique_frames = np.unique(frames)
     stride = _frame_stride(path, frames, unique_frames, lines)
-    steps = np.rint((frames - unique_frames[0]) / stride).astype(np.int64)
+    ped_ids, agent = np.unique(peds, return_inverse=True)
+    span = np.rint((frames - unique_frames[0]) / stride)
+    last = int(np.argmax(span))
+    # a stray frame id far off the others would make a grid of empty steps too big to allocate
+    check_grid(path, int(lines[last]), ped_ids.size, span[last] + 1, "frame_id")
+    steps = span.astype(np.int64)
     num_steps = int(steps.max()) + 1
 
-    ped_ids, agent = np.unique(peds, return_inverse=True)
     num_agents = ped_ids.size
     cell = agent * num_steps + steps
     order = np.argsort(cell, kind="stable")

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from navsds.datasets import DataError, ethucy, iter_scenes
-from navsds.datasets.sources import detect_format
+from navsds.datasets.sources import detect_format, pass_over_reason
 
 # ---------------------------------------------------------------------------------------------
 # Helpers
@@ -289,14 +289,21 @@ def test_read_source_skips_blank_lines_and_accepts_spaces(tmp_path):
     assert tracks.valid.tolist() == [[True, True]]
 
 
-def test_is_source(tmp_path):
+def test_a_txt_file_looks_like_eth_ucy_data_by_its_name_alone(tmp_path):
     assert ethucy.is_source(write(tmp_path, "0\t1.0\t1.5\t2.5\n"))
     assert ethucy.is_source(write(tmp_path, "0 1 1.5 2.5\n", "spaces.txt"))
-    assert not ethucy.is_source(write(tmp_path, "# ETH/UCY\nsome text\n", "README.txt"))
-    assert not ethucy.is_source(write(tmp_path, "0\t1.0\t1.5\n", "three.txt"))
     assert not ethucy.is_source(write(tmp_path, "0\t1.0\t1.5\t2.5\n", "data.csv"))
-    assert not ethucy.is_source(write(tmp_path, "", "empty.txt"))
     assert not ethucy.is_source(tmp_path)
+    # documentation is passed over by the sources' rule, before any format is asked
+    readme = write(tmp_path, "# ETH/UCY\nsome text\n", "README.txt")
+    assert detect_format(readme) is None and pass_over_reason(readme) == "documentation"
+    # a .txt that is not four numbers a row is data that fails, naming the line: never passed over
+    for text, name, record in (("0\t1.0\t1.5\n", "three.txt", 1), ("", "empty.txt", None)):
+        path = write(tmp_path, text, name)
+        assert ethucy.is_source(path) and detect_format(path) == "ethucy"
+        with pytest.raises(DataError) as info:
+            list(iter_scenes(path))
+        assert (info.value.file, info.value.record) == (str(path), record)
 
 
 def test_sequence_windows_jump_gaps_of_empty_frames(tmp_path):
@@ -374,3 +381,19 @@ def test_empty_file(tmp_path, text):
     with pytest.raises(DataError, match="empty") as info:
         read_one(path)
     assert (info.value.file, info.value.record, info.value.field) == (str(path), None, None)
+
+
+# ---------------------------------------------------------------------------------------------
+# Found by fuzzing (tests/datasets/test_fuzz_loaders.py)
+
+
+@pytest.mark.parametrize("frame", ["10000000000.0", "1e301"])
+def test_a_frame_id_far_off_the_others_is_refused_before_allocating(tmp_path, frame):
+    # one stray frame id made a grid of 10**9 empty steps: 730 GB asked of numpy (1e301 overflowed the
+    # step index first)
+    rows = rows_text([(0, 1, 1.0, 2.0), (10, 1, 1.5, 2.0), (10, 2, 3.0, 4.0)])
+    path = write(tmp_path, rows + f"{frame}\t2\t3.0\t4.0\n")
+    with pytest.raises(DataError) as info:
+        read_one(path)
+    assert (info.value.file, info.value.record, info.value.field) == (str(path), 4, "frame_id")
+    assert "agent-steps" in info.value.problem
